@@ -1,0 +1,109 @@
+"""Small dense linear algebra kernels (numba), sized for f <= 12 coordinates.
+
+Hand-written so that the hot loops avoid LAPACK call overhead on 2x2 ... 16x16 matrices.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._jit import njit
+
+
+@njit
+def solve_linear(A, b):
+    """Solve A x = b by Gaussian elimination with partial pivoting (A, b are not modified)."""
+    n = A.shape[0]
+    M = A.copy()
+    x = b.copy()
+    for k in range(n):
+        p = k
+        best = abs(M[k, k])
+        for i in range(k + 1, n):
+            v = abs(M[i, k])
+            if v > best:
+                best = v
+                p = i
+        if p != k:
+            for j in range(n):
+                t = M[k, j]
+                M[k, j] = M[p, j]
+                M[p, j] = t
+            t = x[k]
+            x[k] = x[p]
+            x[p] = t
+        piv = M[k, k]
+        for i in range(k + 1, n):
+            fac = M[i, k] / piv
+            if fac != 0.0:
+                for j in range(k + 1, n):
+                    M[i, j] -= fac * M[k, j]
+                x[i] -= fac * x[k]
+    for k in range(n - 1, -1, -1):
+        s = x[k]
+        for j in range(k + 1, n):
+            s -= M[k, j] * x[j]
+        x[k] = s / M[k, k]
+    return x
+
+
+@njit
+def householder_qr(A):
+    """Full QR of a tall m x k matrix: A = Q[:, :k] R, Q orthogonal (m x m), R (k x k).
+
+    Used on C^T for eq. (4): Q = [Q_c J_c].
+    """
+    m, k = A.shape
+    R = A.copy()
+    Q = np.eye(m)
+    v = np.empty(m)
+    for j in range(k):
+        normx = 0.0
+        for i in range(j, m):
+            normx += R[i, j] * R[i, j]
+        normx = np.sqrt(normx)
+        if normx == 0.0:
+            continue
+        alpha = -normx if R[j, j] >= 0.0 else normx
+        vn2 = 0.0
+        for i in range(m):
+            v[i] = 0.0
+        for i in range(j, m):
+            v[i] = R[i, j]
+        v[j] -= alpha
+        for i in range(j, m):
+            vn2 += v[i] * v[i]
+        if vn2 == 0.0:
+            continue
+        for c in range(k):
+            s = 0.0
+            for i in range(j, m):
+                s += v[i] * R[i, c]
+            s *= 2.0 / vn2
+            for i in range(j, m):
+                R[i, c] -= s * v[i]
+        for r in range(m):
+            s = 0.0
+            for i in range(j, m):
+                s += Q[r, i] * v[i]
+            s *= 2.0 / vn2
+            for i in range(j, m):
+                Q[r, i] -= s * v[i]
+    Rk = np.zeros((k, k))
+    for i in range(k):
+        for c in range(i, k):
+            Rk[i, c] = R[i, c]
+    return Q, Rk
+
+
+@njit
+def solve_upper_transposed(R, b):
+    """Solve R^T x = b for upper-triangular R (forward substitution): R_c^{-T} of (6), (12)."""
+    n = R.shape[0]
+    x = np.empty(n)
+    for i in range(n):
+        s = b[i]
+        for j in range(i):
+            s -= R[j, i] * x[j]
+        x[i] = s / R[i, i]
+    return x

@@ -1,0 +1,148 @@
+"""Modal reduction of the long link and the constants of the reduced multibody model.
+
+Two mode families (section 3 of the paper leaves the choice open):
+
+* ``pinned`` -- eigenmodes of the beam with w(0) = w(l_J) = 0, i.e. the drives-locked modes
+  of the mechanism. The floating frame's x axis is the chord sled 1 -> joint, so the loop
+  constraints do not depend on q_e.
+* ``clamped`` -- cantilever modes (tangent frame, w(0) = w'(0) = 0) with the tip body. The joint
+  then moves with q_e in the body frame and the constraints depend on q_e.
+
+Both are mass-normalised with respect to the full generalised mass (beam, m_E, J_E).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal, NamedTuple
+
+import numpy as np
+import scipy.linalg as sla
+
+from .beam_fe import BeamModel
+from .params import ParameterError, RigParameters
+
+ModeFamily = Literal["pinned", "clamped"]
+MODE_FAMILIES: tuple[str, ...] = ("pinned", "clamped")
+MAX_MODES = 10
+
+
+class ModelConstants(NamedTuple):
+    """Everything the numerical kernels need about the reduced model (SI units).
+
+    q = [alpha_1, alpha_2, q_e]. Inertia integrals are over the long link including the tip
+    point mass m_E; J_E enters through the tip slope phi'(L).
+    """
+
+    x_10: float
+    x_20: float
+    l_J: float
+    l_2: float
+    L: float
+    m_long: float  # int dm of the long link (beam + m_E)
+    S_x: float  # int l dm
+    J_xx: float  # int l^2 dm
+    J_E: float
+    m_short: float  # short link + joint mass
+    S_2: float  # first moment of the short link about sled 2
+    I_2: float  # inertia of the short link about sled 2
+    S_phi: np.ndarray  # (n,) int phi dm
+    L_phi: np.ndarray  # (n,) int l phi dm
+    M_ww: np.ndarray  # (n, n) int phi phi^T dm (translational)
+    M_ee: np.ndarray  # (n, n) M_ww + J_E phi'_L phi'_L^T
+    K_ee: np.ndarray  # (n, n) modal stiffness
+    D_ee: np.ndarray  # (n, n) modal damping, beta K_ee
+    phi_J: np.ndarray  # (n,) deflection at the joint
+    phi_L: np.ndarray  # (n,) deflection at the tip
+    dphi_L: np.ndarray  # (n,) slope at the tip
+    C_kappa: np.ndarray  # (n_gauges, n) curvature output matrix, eq. (2)-(3)
+    m_ae: np.ndarray  # (n,) constant coupling M[alpha_1, q_e] = L_phi + J_E phi'_L
+    M_ee_inv: np.ndarray  # (n, n) inverse of M_ee (constant)
+
+
+def _normalise_signs(Phi: np.ndarray) -> np.ndarray:
+    Phi = Phi.copy()
+    w = Phi[0::2]
+    for j in range(Phi.shape[1]):
+        i = int(np.argmax(np.abs(w[:, j])))
+        if w[i, j] < 0:
+            Phi[:, j] = -Phi[:, j]
+    return Phi
+
+
+def _family_eigenmodes(beam: BeamModel, family: str, n_modes: int):
+    rig = beam.rig
+    if family == "pinned":
+        fixed = [beam.node_dof(0), beam.node_dof(rig.joint_node)]
+    elif family == "clamped":
+        fixed = [beam.node_dof(0), beam.node_dof(0, slope=True)]
+    else:
+        raise ParameterError(f"mode family must be one of {MODE_FAMILIES}, got {family!r}")
+    free = np.array([d for d in range(beam.n_dof) if d not in fixed])
+    lam, vec = sla.eigh(beam.K[np.ix_(free, free)], beam.M[np.ix_(free, free)],
+                        subset_by_index=[0, n_modes - 1])
+    Phi = np.zeros((beam.n_dof, n_modes))
+    Phi[free] = vec
+    return np.sqrt(lam), _normalise_signs(Phi)
+
+
+@dataclass(frozen=True, eq=False)
+class ModalBasis:
+    """Reduced long link: n_modes shapes of one family on the FE mesh."""
+
+    rig: RigParameters
+    family: str
+    n_modes: int
+    Phi: np.ndarray  # (n_dof, n_modes) nodal mode shapes
+    family_omegas: np.ndarray  # eigenvalues of the family's own boundary-value problem [rad/s]
+    omega_1_locked: float  # first drives-locked angular frequency (sets beta)
+    beta: float  # stiffness-proportional damping coefficient [s]
+    beam: BeamModel
+    constants: ModelConstants
+
+    def shape(self, positions, derivative: int = 0) -> np.ndarray:
+        """Deflection (0), slope (1) or curvature (2) shape functions at positions; (len, n)."""
+        return self.beam.field_matrix(positions, derivative) @ self.Phi
+
+    def curvature_matrix(self, positions) -> np.ndarray:
+        """C_kappa of eq. (3) for strain gauges at the given positions."""
+        return self.shape(positions, 2)
+
+
+def modal_basis(rig: RigParameters, family: str = "pinned", n_modes: int = 1,
+                beam: BeamModel | None = None) -> ModalBasis:
+    """Build the reduced model of the long link; 1 <= n_modes <= 10."""
+    if family not in MODE_FAMILIES:
+        raise ParameterError(f"mode family must be one of {MODE_FAMILIES}, got {family!r}")
+    if not isinstance(n_modes, (int, np.integer)) or not 1 <= n_modes <= MAX_MODES:
+        raise ParameterError(f"n_modes must be an integer in [1, {MAX_MODES}], got {n_modes!r}")
+    n_modes = int(n_modes)
+    beam = beam or BeamModel(rig)
+    omegas, Phi = _family_eigenmodes(beam, family, n_modes)
+    omega_1 = (omegas[0] if family == "pinned"
+               else _family_eigenmodes(beam, "pinned", 1)[0][0])
+    beta = 2.0 * rig.zeta_1 / omega_1
+    m, S_x, J_xx, s_w, l_w = beam.moment_vectors()
+    tip_w = beam.field_matrix([rig.L], 0) @ Phi
+    tip_slope = beam.field_matrix([rig.L], 1) @ Phi
+    K_ee = Phi.T @ beam.K @ Phi
+    M_ww = Phi.T @ beam.M_translational @ Phi
+    M_ee = Phi.T @ beam.M @ Phi
+    sym = lambda A: np.ascontiguousarray(0.5 * (A + A.T))  # noqa: E731
+    consts = ModelConstants(
+        x_10=float(rig.x_10), x_20=float(rig.x_20), l_J=float(rig.l_J), l_2=float(rig.l_2),
+        L=float(rig.L), m_long=float(m), S_x=float(S_x), J_xx=float(J_xx), J_E=float(rig.J_E),
+        m_short=float(rig.m_2 + rig.m_J),
+        S_2=float(rig.m_2 * rig.l_2 / 2 + rig.m_J * rig.l_2),
+        I_2=float(rig.m_2 * rig.l_2**2 / 3 + rig.m_J * rig.l_2**2),
+        S_phi=np.ascontiguousarray(s_w @ Phi), L_phi=np.ascontiguousarray(l_w @ Phi),
+        M_ww=sym(M_ww), M_ee=sym(M_ee), K_ee=sym(K_ee), D_ee=sym(beta * K_ee),
+        phi_J=np.ascontiguousarray((beam.field_matrix([rig.l_J], 0) @ Phi)[0]),
+        phi_L=np.ascontiguousarray(tip_w[0]), dphi_L=np.ascontiguousarray(tip_slope[0]),
+        C_kappa=np.ascontiguousarray(beam.field_matrix(rig.gauge_positions, 2) @ Phi),
+        m_ae=np.ascontiguousarray(l_w @ Phi + rig.J_E * tip_slope[0]),
+        M_ee_inv=sym(np.linalg.inv(sym(M_ee))),
+    )
+    return ModalBasis(rig=rig, family=family, n_modes=n_modes, Phi=Phi, family_omegas=omegas,
+                      omega_1_locked=float(omega_1), beta=float(beta), beam=beam,
+                      constants=consts)
