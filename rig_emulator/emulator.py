@@ -17,11 +17,13 @@ import numpy as np
 from estimator_core._jit import njit
 from estimator_core.kinematics import inverse_kinematics, rigid_angles
 from estimator_core.model import (
+    close_constraints,
     constraints,
     curvature,
     ee_position,
     ee_velocity,
     mechanical_energy,
+    tangent_basis,
 )
 from estimator_core.modes import MAX_MODES, MODE_FAMILIES, ModalBasis, modal_basis
 from estimator_core.params import HOME_POSE, ParameterError, RigParameters
@@ -222,6 +224,29 @@ class RigEmulator:
         self._last_acc = np.zeros(2)
         self._last_force = np.zeros(2)
 
+    def reset_state(self, q: np.ndarray, qd: np.ndarray, s: np.ndarray, sd: np.ndarray) -> None:
+        """Set an arbitrary state; it is projected onto the constraints (12)-(13) first."""
+        q = np.asarray(q, dtype=float).reshape(self.f)
+        qd = np.asarray(qd, dtype=float).reshape(self.f)
+        s = np.asarray(s, dtype=float).reshape(2)
+        sd = np.asarray(sd, dtype=float).reshape(2)
+        if not all(np.all(np.isfinite(v)) for v in (q, qd, s, sd)):
+            raise ValueError("state must be finite")
+        q2, qd2 = q, qd
+        for _ in range(3):  # fresh QR each round: quadratic convergence
+            Qc, _, Rc = tangent_basis(q2, self.c)
+            q2, qd2, _, rp, rv, ok = close_constraints(q2, qd2, s, sd, Qc, Rc, self.c, 20,
+                                                       self.config.closure_tolerance)
+            if ok:
+                break
+        if not ok:
+            raise ValueError(f"state cannot be closed onto the constraints (residual {rp:.3g} m, "
+                             f"{rv:.3g} m/s)")
+        self._x = np.concatenate([q2, qd2, s, sd, [0.0]])
+        self._k = 0
+        self._last_acc = np.zeros(2)
+        self._last_force = np.zeros(2)
+
     @property
     def sample_index(self) -> int:
         return self._k
@@ -233,7 +258,7 @@ class RigEmulator:
     def truth(self) -> Truth:
         f, c, x = self.f, self.c, self._x
         q, qd, s, sd = x[:f], x[f:2 * f], x[2 * f:2 * f + 2], x[2 * f + 2:2 * f + 4]
-        res = max(np.max(np.abs(constraints(q, s, c))), 0.0)
+        res = np.max(np.abs(constraints(q, s, c)))
         return Truth(t=self.t, q=q.copy(), qd=qd.copy(), s=s.copy(), sd=sd.copy(),
                      ee=ee_position(q, s, c), ee_vel=ee_velocity(q, qd, s, sd, c),
                      kappa=curvature(q, c), drive_acc=self._last_acc.copy(),
