@@ -13,9 +13,13 @@ from ._jit import njit
 @njit
 def solve_linear(A, b):
     """Solve A x = b by Gaussian elimination with partial pivoting (A, b are not modified)."""
-    n = A.shape[0]
-    M = A.copy()
-    x = b.copy()
+    return solve_linear_inplace(A.copy(), b.copy())
+
+
+@njit
+def solve_linear_inplace(M, x):
+    """Solve M y = x in place: M is overwritten by its factors and x by the solution y."""
+    n = M.shape[0]
     for k in range(n):
         p = k
         best = abs(M[k, k])

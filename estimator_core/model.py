@@ -27,7 +27,7 @@ def _dot(a, b):
 @njit
 def _matvec(A, x):
     n, m = A.shape
-    y = np.zeros(n)
+    y = np.empty(n)
     for i in range(n):
         s = 0.0
         for j in range(m):
@@ -37,14 +37,27 @@ def _matvec(A, x):
 
 
 @njit
+def _qe_dot(vec, q):
+    """vec . q_e for q = [alpha_1, alpha_2, q_e] without slicing."""
+    s = 0.0
+    for i in range(vec.shape[0]):
+        s += vec[i] * q[2 + i]
+    return s
+
+
+@njit
 def mass_matrix(q, c):
     """Symmetric positive definite M(q) of (1a)."""
     n = c.phi_J.shape[0]
     f = n + 2
-    qe = q[2:]
     M = np.zeros((f, f))
-    Mq = _matvec(c.M_ww, qe)
-    M[0, 0] = c.J_xx + _dot(qe, Mq) + c.J_E
+    qMq = 0.0
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += c.M_ww[i, j] * q[2 + j]
+        qMq += q[2 + i] * acc
+    M[0, 0] = c.J_xx + qMq + c.J_E
     for i in range(n):
         M[0, 2 + i] = c.m_ae[i]
         M[2 + i, 0] = c.m_ae[i]
@@ -55,73 +68,116 @@ def mass_matrix(q, c):
 
 
 @njit
-def solve_mass(q, r, c):
-    """M(q)^{-1} r by the Schur complement of the constant elastic block M_ee (O(n^2))."""
+def solve_mass_columns_into(q, R, c, Y):
+    """Y = M(q)^{-1} R for a block of right-hand sides R (f x k), written into Y.
+
+    Schur complement on the constant elastic block: only M[alpha_1, alpha_1] depends on q, so
+    one n x n product per column is all the work.
+    """
     n = c.phi_J.shape[0]
-    qe = q[2:]
-    m_aa = c.J_xx + c.J_E + _dot(qe, _matvec(c.M_ww, qe))
-    ye = _matvec(c.M_ee_inv, r[2:])
-    u = _matvec(c.M_ee_inv, c.m_ae)
-    ya = (r[0] - _dot(c.m_ae, ye)) / (m_aa - _dot(c.m_ae, u))
-    y = np.empty(n + 2)
-    y[0] = ya
-    y[1] = r[1] / c.I_2
+    k = R.shape[1]
+    qMq = 0.0
     for i in range(n):
-        y[2 + i] = ye[i] - u[i] * ya
-    return y
+        acc = 0.0
+        for j in range(n):
+            acc += c.M_ww[i, j] * q[2 + j]
+        qMq += q[2 + i] * acc
+    schur = c.m_aa_rigid_schur + qMq
+    for col in range(k):
+        ya = R[0, col]
+        for i in range(n):
+            ya -= c.u_ae[i] * R[2 + i, col]
+        ya /= schur
+        Y[0, col] = ya
+        Y[1, col] = R[1, col] / c.I_2
+        for i in range(n):
+            acc = 0.0
+            for j in range(n):
+                acc += c.M_ee_inv[i, j] * R[2 + j, col]
+            Y[2 + i, col] = acc - c.u_ae[i] * ya
+    return Y
+
+
+@njit
+def solve_mass(q, r, c):
+    """M(q)^{-1} r (see :func:`solve_mass_columns_into`)."""
+    R = np.empty((r.shape[0], 1))
+    R[:, 0] = r
+    Y = np.empty((r.shape[0], 1))
+    solve_mass_columns_into(q, R, c, Y)
+    return Y[:, 0].copy()
+
+
+@njit
+def force_vector_into(q, qd, c, out):
+    """f of (1a): Coriolis/centrifugal terms, elastic stiffness and Kelvin-Voigt damping."""
+    n = c.phi_J.shape[0]
+    ad = qd[0]
+    fa = 0.0
+    for i in range(n):
+        mq = 0.0
+        kq = 0.0
+        dq = 0.0
+        for j in range(n):
+            mq += c.M_ww[i, j] * q[2 + j]
+            kq += c.K_ee[i, j] * q[2 + j]
+            dq += c.D_ee[i, j] * qd[2 + j]
+        fa += mq * qd[2 + i]
+        out[2 + i] = ad * ad * mq - kq - dq
+    out[0] = -2.0 * ad * fa
+    out[1] = 0.0
+    return out
 
 
 @njit
 def force_vector(q, qd, c):
-    """f of (1a): Coriolis/centrifugal terms, elastic stiffness and Kelvin-Voigt damping."""
-    n = c.phi_J.shape[0]
-    f = np.zeros(n + 2)
-    qe = q[2:]
-    qed = qd[2:]
-    ad = qd[0]
-    Mq = _matvec(c.M_ww, qe)
-    f[0] = -2.0 * ad * _dot(Mq, qed)
-    Kq = _matvec(c.K_ee, qe)
-    Dq = _matvec(c.D_ee, qed)
-    for i in range(n):
-        f[2 + i] = ad * ad * Mq[i] - Kq[i] - Dq[i]
-    return f
+    return force_vector_into(q, qd, c, np.empty(q.shape[0]))
 
 
 @njit
-def input_matrix(q, c):
+def input_matrix_into(q, c, B):
     """B(q) of (1a): generalised forces from the drive accelerations u = s''."""
     n = c.phi_J.shape[0]
-    B = np.zeros((n + 2, 2))
     sa = np.sin(q[0])
     ca = np.cos(q[0])
-    B[0, 0] = sa * c.S_x + ca * _dot(c.S_phi, q[2:])
+    B[0, 0] = sa * c.S_x + ca * _qe_dot(c.S_phi, q)
+    B[0, 1] = 0.0
+    B[1, 0] = 0.0
+    B[1, 1] = c.S_2 * np.sin(q[1])
     for i in range(n):
         B[2 + i, 0] = sa * c.S_phi[i]
-    B[1, 1] = c.S_2 * np.sin(q[1])
+        B[2 + i, 1] = 0.0
     return B
 
 
 @njit
-def constraints(q, s, c):
+def input_matrix(q, c):
+    return input_matrix_into(q, c, np.empty((q.shape[0], 2)))
+
+
+@njit
+def constraints_into(q, s, c, r):
     """Loop-closing constraints c(q, s) of (1b): joint on the long link minus joint on the short."""
     sa = np.sin(q[0])
     ca = np.cos(q[0])
-    wJ = _dot(c.phi_J, q[2:])
-    r = np.empty(2)
+    wJ = _qe_dot(c.phi_J, q)
     r[0] = (c.x_10 + s[0] + c.l_J * ca - wJ * sa) - (c.x_20 + s[1] + c.l_2 * np.cos(q[1]))
     r[1] = (c.l_J * sa + wJ * ca) - c.l_2 * np.sin(q[1])
     return r
 
 
 @njit
-def constraint_jacobian(q, c):
+def constraints(q, s, c):
+    return constraints_into(q, s, c, np.empty(2))
+
+
+@njit
+def constraint_jacobian_into(q, c, C):
     """C = dc/dq (2 x f)."""
     n = c.phi_J.shape[0]
-    C = np.zeros((2, n + 2))
     sa = np.sin(q[0])
     ca = np.cos(q[0])
-    wJ = _dot(c.phi_J, q[2:])
+    wJ = _qe_dot(c.phi_J, q)
     C[0, 0] = -c.l_J * sa - wJ * ca
     C[1, 0] = c.l_J * ca - wJ * sa
     C[0, 1] = c.l_2 * np.sin(q[1])
@@ -133,6 +189,11 @@ def constraint_jacobian(q, c):
 
 
 @njit
+def constraint_jacobian(q, c):
+    return constraint_jacobian_into(q, c, np.empty((2, q.shape[0])))
+
+
+@njit
 def constraint_rate(sd):
     """c' = dc/dt of (5a) from the drive velocities."""
     r = np.zeros(2)
@@ -141,18 +202,22 @@ def constraint_rate(sd):
 
 
 @njit
-def constraint_velocity_terms(q, qd, c):
+def constraint_velocity_terms_into(q, qd, c, g):
     """dC/dt q' (the velocity part of c'' in (5b))."""
     sa = np.sin(q[0])
     ca = np.cos(q[0])
-    wJ = _dot(c.phi_J, q[2:])
-    wJd = _dot(c.phi_J, qd[2:])
+    wJ = _qe_dot(c.phi_J, q)
+    wJd = _qe_dot(c.phi_J, qd)
     ad = qd[0]
     bd = qd[1]
-    g = np.empty(2)
     g[0] = -ad * ad * (c.l_J * ca - wJ * sa) - 2.0 * ad * wJd * ca + bd * bd * c.l_2 * np.cos(q[1])
     g[1] = -ad * ad * (c.l_J * sa + wJ * ca) - 2.0 * ad * wJd * sa + bd * bd * c.l_2 * np.sin(q[1])
     return g
+
+
+@njit
+def constraint_velocity_terms(q, qd, c):
+    return constraint_velocity_terms_into(q, qd, c, np.empty(2))
 
 
 @njit
@@ -164,58 +229,97 @@ def constraint_acceleration_terms(q, qd, sdd, c):
 
 
 @njit
-def constraint_velocity_residual(q, qd, sd, c):
-    """c-dot of (5a)."""
-    C = constraint_jacobian(q, c)
-    r = _matvec(C, qd)
-    r[0] += sd[0] - sd[1]
+def constraint_velocity_residual_into(q, qd, sd, c, r):
+    """c-dot of (5a): C q' + c'."""
+    sa = np.sin(q[0])
+    ca = np.cos(q[0])
+    wJ = _qe_dot(c.phi_J, q)
+    wJd = _qe_dot(c.phi_J, qd)
+    r[0] = ((-c.l_J * sa - wJ * ca) * qd[0] + c.l_2 * np.sin(q[1]) * qd[1] - sa * wJd
+            + sd[0] - sd[1])
+    r[1] = (c.l_J * ca - wJ * sa) * qd[0] - c.l_2 * np.cos(q[1]) * qd[1] + ca * wJd
     return r
 
 
 @njit
-def ee_position(q, s, c):
+def constraint_velocity_residual(q, qd, sd, c):
+    return constraint_velocity_residual_into(q, qd, sd, c, np.empty(2))
+
+
+@njit
+def ee_position_into(q, s, c, p):
     """End-effector (tip, l = L) position including the elastic tip deflection."""
     sa = np.sin(q[0])
     ca = np.cos(q[0])
-    wL = _dot(c.phi_L, q[2:])
-    p = np.empty(2)
+    wL = _qe_dot(c.phi_L, q)
     p[0] = c.x_10 + s[0] + c.L * ca - wL * sa
     p[1] = c.L * sa + wL * ca
     return p
 
 
 @njit
-def ee_velocity(q, qd, s, sd, c):
+def ee_position(q, s, c):
+    return ee_position_into(q, s, c, np.empty(2))
+
+
+@njit
+def ee_velocity_into(q, qd, s, sd, c, v):
     """End-effector velocity."""
     sa = np.sin(q[0])
     ca = np.cos(q[0])
-    wL = _dot(c.phi_L, q[2:])
-    wLd = _dot(c.phi_L, qd[2:])
+    wL = _qe_dot(c.phi_L, q)
+    wLd = _qe_dot(c.phi_L, qd)
     ad = qd[0]
-    v = np.empty(2)
     v[0] = sd[0] + ad * (-c.L * sa - wL * ca) - wLd * sa
     v[1] = ad * (c.L * ca - wL * sa) + wLd * ca
     return v
 
 
 @njit
-def curvature(q, c):
-    """Curvature at the strain gauges, kappa = C_kappa q_e, eqs. (2)-(3)."""
-    return _matvec(c.C_kappa, q[2:])
+def ee_velocity(q, qd, s, sd, c):
+    return ee_velocity_into(q, qd, s, sd, c, np.empty(2))
 
 
 @njit
-def velocity_forces_on_drives(q, qd, c):
+def curvature_into(q, c, out):
+    """Curvature at the strain gauges, kappa = C_kappa q_e, eqs. (2)-(3)."""
+    for g in range(c.C_kappa.shape[0]):
+        out[g] = _qe_dot(c.C_kappa[g], q)
+    return out
+
+
+@njit
+def curvature(q, c):
+    return curvature_into(q, c, np.empty(c.C_kappa.shape[0]))
+
+
+@njit
+def velocity_forces_on_drives_into(q, qd, c, fs):
     """Velocity-dependent inertial forces of the mechanism along the rails, f_s."""
     sa = np.sin(q[0])
     ca = np.cos(q[0])
     ad = qd[0]
-    w1 = _dot(c.S_phi, q[2:])
-    w1d = _dot(c.S_phi, qd[2:])
-    fs = np.empty(2)
+    w1 = _qe_dot(c.S_phi, q)
+    w1d = _qe_dot(c.S_phi, qd)
     fs[0] = ad * ad * (c.S_x * ca - w1 * sa) + 2.0 * ad * w1d * ca
     fs[1] = qd[1] * qd[1] * c.S_2 * np.cos(q[1])
     return fs
+
+
+@njit
+def velocity_forces_on_drives(q, qd, c):
+    return velocity_forces_on_drives_into(q, qd, c, np.empty(2))
+
+
+@njit
+def drive_reaction_forces_from_terms(B, fs, qdd, sdd, lam, c, F):
+    """F = M_ss s'' - B^T q'' - f_s - c_s^T lambda with B and f_s already evaluated."""
+    F[0] = c.m_long * sdd[0] - fs[0] - lam[0]
+    F[1] = c.m_short * sdd[1] - fs[1] + lam[0]
+    for i in range(qdd.shape[0]):
+        F[0] -= B[i, 0] * qdd[i]
+        F[1] -= B[i, 1] * qdd[i]
+    return F
 
 
 @njit
@@ -224,15 +328,8 @@ def drive_reaction_forces(q, qd, qdd, sdd, lam, c):
 
     From the rows of the extended system p = [s, q]: F = M_ss s'' - B^T q'' - f_s - c_s^T lambda.
     """
-    B = input_matrix(q, c)
-    fs = velocity_forces_on_drives(q, qd, c)
-    F = np.empty(2)
-    F[0] = c.m_long * sdd[0] - fs[0] - lam[0]
-    F[1] = c.m_short * sdd[1] - fs[1] + lam[0]
-    for i in range(qdd.shape[0]):
-        F[0] -= B[i, 0] * qdd[i]
-        F[1] -= B[i, 1] * qdd[i]
-    return F
+    return drive_reaction_forces_from_terms(input_matrix(q, c), velocity_forces_on_drives(q, qd, c),
+                                            qdd, sdd, lam, c, np.empty(2))
 
 
 @njit

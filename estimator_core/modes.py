@@ -58,6 +58,8 @@ class ModelConstants(NamedTuple):
     C_kappa: np.ndarray  # (n_gauges, n) curvature output matrix, eq. (2)-(3)
     m_ae: np.ndarray  # (n,) constant coupling M[alpha_1, q_e] = L_phi + J_E phi'_L
     M_ee_inv: np.ndarray  # (n, n) inverse of M_ee (constant)
+    u_ae: np.ndarray  # (n,) M_ee^{-1} m_ae
+    m_aa_rigid_schur: float  # J_xx + J_E - m_ae^T M_ee^{-1} m_ae
 
 
 def _normalise_signs(Phi: np.ndarray) -> np.ndarray:
@@ -142,6 +144,9 @@ def modal_basis(rig: RigParameters, family: str = "pinned", n_modes: int = 1,
         C_kappa=np.ascontiguousarray(beam.field_matrix(rig.gauge_positions, 2) @ Phi),
         m_ae=np.ascontiguousarray(l_w @ Phi + rig.J_E * tip_slope[0]),
         M_ee_inv=sym(np.linalg.inv(sym(M_ee))),
+        u_ae=np.ascontiguousarray(np.linalg.solve(sym(M_ee), l_w @ Phi + rig.J_E * tip_slope[0])),
+        m_aa_rigid_schur=float(J_xx + rig.J_E - (l_w @ Phi + rig.J_E * tip_slope[0])
+                               @ np.linalg.solve(sym(M_ee), l_w @ Phi + rig.J_E * tip_slope[0])),
     )
     return ModalBasis(rig=rig, family=family, n_modes=n_modes, Phi=Phi, family_omegas=omegas,
                       omega_1_locked=float(omega_1), beta=float(beta), beam=beam,

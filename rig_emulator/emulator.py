@@ -20,16 +20,19 @@ from estimator_core.model import (
     close_constraints,
     constraints,
     curvature,
+    curvature_into,
     ee_position,
+    ee_position_into,
     ee_velocity,
+    ee_velocity_into,
     mechanical_energy,
     tangent_basis,
 )
 from estimator_core.modes import MAX_MODES, MODE_FAMILIES, ModalBasis, modal_basis
 from estimator_core.params import HOME_POSE, ParameterError, RigParameters
 
-from .kernels import IDEAL, SERVO, rk4_step
-from .sensors import SensorNoise, SensorParameters, sensor_sample
+from .kernels import IDEAL, SERVO, make_workspace, rk4_step
+from .sensors import SensorNoise, SensorParameters, sensor_sample, sensor_sample_into
 
 DRIVE_MODES = ("servo", "ideal")
 
@@ -65,7 +68,7 @@ class EmulatorConfig:
     ee_mass_scale: float = 1.0
     substeps: int = 1  # RK4 sub-steps per sample
     newton_iterations: int = 6
-    closure_tolerance: float = 1e-12
+    closure_tolerance: float = 1e-11  # closed when the residual exceeds it (< 1e-10 asked)
 
     def __post_init__(self) -> None:
         if self.family not in MODE_FAMILIES:
@@ -135,11 +138,14 @@ class MeasurementBatch(NamedTuple):
 @njit
 def emulate_batch(x, cmds, normals, uniforms, offset, out_left, out_val, sensor_p, h, n_sub,
                   drive_mode, drive, c, newton_iter, tol):
-    """Integrate and measure len(cmds) samples. Returns per-sample arrays after each sample."""
+    """Integrate and measure len(cmds) samples; x is advanced in place.
+
+    Returns per-sample arrays after each sample and the count of unconverged closures."""
     N = cmds.shape[0]
     n = c.phi_J.shape[0]
     f = n + 2
     ng = c.C_kappa.shape[0]
+    w = make_workspace(f)
     Q = np.empty((N, f))
     QD = np.empty((N, f))
     S = np.empty((N, 2))
@@ -155,31 +161,29 @@ def emulate_batch(x, cmds, normals, uniforms, offset, out_left, out_val, sensor_
     KM = np.empty((N, ng))
     bad = 0
     for k in range(N):
-        x, rp, rv, _, ok, sdd0, F0 = rk4_step(x, cmds[k], h, n_sub, drive_mode, drive, c,
-                                              newton_iter, tol)
+        rp, rv, _, ok = rk4_step(x, cmds[k], h, n_sub, drive_mode, drive, c, newton_iter, tol, w)
         if not ok:
             bad += 1
         q = x[:f]
         qd = x[f:2 * f]
         s = x[2 * f:2 * f + 2]
         sd = x[2 * f + 2:2 * f + 4]
-        Q[k] = q
-        QD[k] = qd
-        S[k] = s
-        SD[k] = sd
-        SDD[k] = sdd0
-        F[k] = F0
-        EE[k] = ee_position(q, s, c)
-        EEV[k] = ee_velocity(q, qd, s, sd, c)
-        kap = curvature(q, c)
-        K[k] = kap
+        for i in range(f):
+            Q[k, i] = q[i]
+            QD[k, i] = qd[i]
+        for i in range(2):
+            S[k, i] = s[i]
+            SD[k, i] = sd[i]
+            SDD[k, i] = w.sdd0[i]
+            F[k, i] = w.F0[i]
+        ee_position_into(q, s, c, EE[k])
+        ee_velocity_into(q, qd, s, sd, c, EEV[k])
+        curvature_into(q, c, K[k])
         W[k] = x[2 * f + 4]
         R[k] = max(rp, rv)
-        sm, km = sensor_sample(s, kap, offset, out_left, out_val, normals[k], uniforms[k],
-                               sensor_p)
-        SM[k] = sm
-        KM[k] = km
-    return x, Q, QD, S, SD, SDD, F, EE, EEV, K, W, R, SM, KM, bad
+        sensor_sample_into(s, K[k], offset, out_left, out_val, normals[k], uniforms[k],
+                           sensor_p, SM[k], KM[k])
+    return Q, QD, S, SD, SDD, F, EE, EEV, K, W, R, SM, KM, bad
 
 
 class RigEmulator:
@@ -290,8 +294,9 @@ class RigEmulator:
         N = cmds.shape[0]
         normals, uniforms = self._noise.take(N)
         cfg = self.config
-        (x, Q, QD, S, SD, SDD, F, EE, EEV, K, W, R, SM, KM, bad) = emulate_batch(
-            self._x, cmds, normals, uniforms, self._offset, self._out_left, self._out_val,
+        x = self._x.copy()
+        (Q, QD, S, SD, SDD, F, EE, EEV, K, W, R, SM, KM, bad) = emulate_batch(
+            x, cmds, normals, uniforms, self._offset, self._out_left, self._out_val,
             self._sensor_p, self.T / cfg.substeps, cfg.substeps, self._drive_mode, self._drive,
             self.c, cfg.newton_iterations, cfg.closure_tolerance)
         t = (self._k + 1 + np.arange(N)) * self.T

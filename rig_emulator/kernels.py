@@ -11,43 +11,85 @@ Drive models (``drive_mode``):
 1 ``ideal``: the same tracking law without friction and load at a bandwidth far above the
    rig's modes, so s follows the command (to well below the encoder resolution) while s, s'
    stay continuous states of the integration.
+
+The hot loop allocates nothing per sample: every kernel writes into the work arrays of
+:func:`make_workspace`, allocated once per batch (an allocation costs about as much as a
+whole constraint evaluation at these sizes).
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from estimator_core._jit import njit
-from estimator_core.linalg import solve_linear
+from estimator_core.linalg import solve_linear_inplace
 from estimator_core.model import (
     close_constraints,
-    constraint_jacobian,
-    constraint_velocity_terms,
-    drive_reaction_forces,
-    force_vector,
-    input_matrix,
-    solve_mass,
+    constraint_jacobian_into,
+    constraint_velocity_residual_into,
+    constraint_velocity_terms_into,
+    constraints_into,
+    drive_reaction_forces_from_terms,
+    force_vector_into,
+    input_matrix_into,
+    solve_mass_columns_into,
     tangent_basis,
-    velocity_forces_on_drives,
+    velocity_forces_on_drives_into,
 )
 
 SERVO = 0
 IDEAL = 1
 
 
+class Workspace(NamedTuple):
+    C: np.ndarray  # (2, f)
+    B: np.ndarray  # (f, 2)
+    g: np.ndarray  # (2,)
+    fv: np.ndarray  # (f,)
+    R: np.ndarray  # (f, 4) right-hand sides [f, B[:, 0], C^T]
+    Y: np.ndarray  # (f, 4) M^{-1} R
+    fs: np.ndarray  # (2,)
+    A: np.ndarray  # (4, 4)
+    b: np.ndarray  # (4,)
+    qdd: np.ndarray  # (f,)
+    sdd: np.ndarray  # (2,)
+    lam: np.ndarray  # (2,)
+    F: np.ndarray  # (2,)
+    k1: np.ndarray  # (nx,) RK4 stages
+    k2: np.ndarray
+    k3: np.ndarray
+    k4: np.ndarray
+    xt: np.ndarray  # (nx,) stage state
+    r2: np.ndarray  # (2,) residual scratch
+    sdd0: np.ndarray  # (2,) s'' at the start of the last sample
+    F0: np.ndarray  # (2,) F_mech at the start of the last sample
+
+
 @njit
-def _servo_acceleration(tau, s, sd, cmd, omega, zeta):
-    a = np.empty(2)
+def make_workspace(f):
+    nx = 2 * f + 5
+    return Workspace(np.zeros((2, f)), np.zeros((f, 2)), np.zeros(2), np.zeros(f),
+                     np.zeros((f, 4)), np.zeros((f, 4)), np.zeros(2), np.zeros((4, 4)),
+                     np.zeros(4), np.zeros(f), np.zeros(2), np.zeros(2), np.zeros(2),
+                     np.zeros(nx), np.zeros(nx), np.zeros(nx), np.zeros(nx), np.zeros(nx),
+                     np.zeros(2), np.zeros(2), np.zeros(2))
+
+
+@njit
+def _tracking_acceleration(tau, x, f, cmd, omega, zeta, out):
     for i in range(2):
         s_cmd = cmd[0, i] + cmd[1, i] * tau + 0.5 * cmd[2, i] * tau * tau
         sd_cmd = cmd[1, i] + cmd[2, i] * tau
-        a[i] = omega * omega * (s_cmd - s[i]) + 2.0 * zeta * omega * (sd_cmd - sd[i]) + cmd[2, i]
-    return a
+        out[i] = (omega * omega * (s_cmd - x[2 * f + i])
+                  + 2.0 * zeta * omega * (sd_cmd - x[2 * f + 2 + i]) + cmd[2, i])
+    return out
 
 
 @njit
-def rig_rhs(x, tau, cmd, drive_mode, drive, c):
-    """Time derivative of the emulator state; also returns q'', s'', lambda and F_mech.
+def rig_rhs(x, tau, cmd, drive_mode, drive, c, w, xd):
+    """Write the emulator state derivative into xd; q'', s'', lambda, F_mech land in w.
 
     ``drive`` = [omega_s, zeta_s, m_s, F_c, b_v, v_eps, omega_ideal, zeta_ideal].
     q'' = M^{-1}(f + B s'' + C^T lambda) is eliminated (O(n^2) through the constant M_ee), which
@@ -57,131 +99,163 @@ def rig_rhs(x, tau, cmd, drive_mode, drive, c):
     f = n + 2
     q = x[:f]
     qd = x[f:2 * f]
-    s = x[2 * f:2 * f + 2]
-    sd = x[2 * f + 2:2 * f + 4]
-    C = constraint_jacobian(q, c)
-    B = input_matrix(q, c)
-    g = constraint_velocity_terms(q, qd, c)
-    a0 = solve_mass(q, force_vector(q, qd, c), c)
-    As0 = solve_mass(q, B[:, 0].copy(), c)
-    As1 = np.zeros(f)
-    As1[1] = B[1, 1] / c.I_2
-    Al0 = solve_mass(q, C[0].copy(), c)
-    Al1 = solve_mass(q, C[1].copy(), c)
-    # C-products (2 x 2 each) and C a0
-    CAs = np.zeros((2, 2))
-    CAl = np.zeros((2, 2))
-    Ca0 = np.zeros(2)
-    for k in range(2):
-        for i in range(f):
-            CAs[k, 0] += C[k, i] * As0[i]
-            CAs[k, 1] += C[k, i] * As1[i]
-            CAl[k, 0] += C[k, i] * Al0[i]
-            CAl[k, 1] += C[k, i] * Al1[i]
-            Ca0[k] += C[k, i] * a0[i]
-    CAs[0, 0] += 1.0  # + c_s, c_s = [[1, -1], [0, 0]]
-    CAs[0, 1] -= 1.0
-    sdd = np.empty(2)
-    lam = np.empty(2)
-    if drive_mode == SERVO:
-        a_servo = _servo_acceleration(tau, s, sd, cmd, drive[0], drive[1])
-        fs = velocity_forces_on_drives(q, qd, c)
-        m_s = drive[2]
-        BAs = np.zeros((2, 2))
-        BAl = np.zeros((2, 2))
-        Ba0 = np.zeros(2)
-        for i in range(f):
-            BAs[0, 0] += B[i, 0] * As0[i]
-            BAs[0, 1] += B[i, 0] * As1[i]
-            BAs[1, 0] += B[i, 1] * As0[i]
-            BAs[1, 1] += B[i, 1] * As1[i]
-            BAl[0, 0] += B[i, 0] * Al0[i]
-            BAl[0, 1] += B[i, 0] * Al1[i]
-            BAl[1, 0] += B[i, 1] * Al0[i]
-            BAl[1, 1] += B[i, 1] * Al1[i]
-            Ba0[0] += B[i, 0] * a0[i]
-            Ba0[1] += B[i, 1] * a0[i]
-        A = np.zeros((4, 4))
-        b = np.zeros(4)
-        # drive rows: (M_ss + m_s - B^T A_s) s'' - (B^T A_l + c_s^T) lambda = rhs_s + B^T a0
-        A[0, 0] = c.m_long + m_s
-        A[1, 1] = c.m_short + m_s
-        for k in range(2):
-            for j in range(2):
-                A[k, j] -= BAs[k, j]
-                A[k, 2 + j] = -BAl[k, j]
-            fric = drive[3] * np.tanh(sd[k] / drive[5]) + drive[4] * sd[k]
-            b[k] = m_s * a_servo[k] - fric + fs[k] + Ba0[k]
-        A[0, 2] -= 1.0
-        A[1, 2] += 1.0
-        # constraint rows: (C A_s + c_s) s'' + C A_l lambda = -g - C a0
-        for k in range(2):
-            for j in range(2):
-                A[2 + k, j] = CAs[k, j]
-                A[2 + k, 2 + j] = CAl[k, j]
-            b[2 + k] = -g[k] - Ca0[k]
-        sol = solve_linear(A, b)
-        sdd[0] = sol[0]
-        sdd[1] = sol[1]
-        lam[0] = sol[2]
-        lam[1] = sol[3]
-    else:
-        a_id = _servo_acceleration(tau, s, sd, cmd, drive[6], drive[7])
-        sdd[0] = a_id[0]
-        sdd[1] = a_id[1]
-        r0 = -g[0] - Ca0[0] - CAs[0, 0] * sdd[0] - CAs[0, 1] * sdd[1]
-        r1 = -g[1] - Ca0[1] - CAs[1, 0] * sdd[0] - CAs[1, 1] * sdd[1]
-        det = CAl[0, 0] * CAl[1, 1] - CAl[0, 1] * CAl[1, 0]
-        lam[0] = (CAl[1, 1] * r0 - CAl[0, 1] * r1) / det
-        lam[1] = (CAl[0, 0] * r1 - CAl[1, 0] * r0) / det
-    qdd = np.empty(f)
+    C = constraint_jacobian_into(q, c, w.C)
+    B = input_matrix_into(q, c, w.B)
+    g = constraint_velocity_terms_into(q, qd, c, w.g)
+    fv = force_vector_into(q, qd, c, w.fv)
+    fs = velocity_forces_on_drives_into(q, qd, c, w.fs)
+    R = w.R
     for i in range(f):
-        qdd[i] = a0[i] + As0[i] * sdd[0] + As1[i] * sdd[1] + Al0[i] * lam[0] + Al1[i] * lam[1]
-    F = drive_reaction_forces(q, qd, qdd, sdd, lam, c)
-    xd = np.empty(x.shape[0])
+        R[i, 0] = fv[i]
+        R[i, 1] = B[i, 0]
+        R[i, 2] = C[0, i]
+        R[i, 3] = C[1, i]
+    Y = solve_mass_columns_into(q, R, c, w.Y)
+    # M^{-1} B[:, 1] has the single entry B[1, 1] / I_2 (the short link is decoupled)
+    as1 = B[1, 1] / c.I_2
+    cas00 = 1.0  # C A_s + c_s, c_s = [[1, -1], [0, 0]]
+    cas01 = -1.0 + C[0, 1] * as1
+    cas10 = 0.0
+    cas11 = C[1, 1] * as1
+    cal00 = 0.0
+    cal01 = 0.0
+    cal10 = 0.0
+    cal11 = 0.0
+    ca0 = 0.0
+    ca1 = 0.0
+    for i in range(f):
+        cas00 += C[0, i] * Y[i, 1]
+        cas10 += C[1, i] * Y[i, 1]
+        cal00 += C[0, i] * Y[i, 2]
+        cal01 += C[0, i] * Y[i, 3]
+        cal10 += C[1, i] * Y[i, 2]
+        cal11 += C[1, i] * Y[i, 3]
+        ca0 += C[0, i] * Y[i, 0]
+        ca1 += C[1, i] * Y[i, 0]
+    sdd = w.sdd
+    lam = w.lam
+    if drive_mode == SERVO:
+        a = _tracking_acceleration(tau, x, f, cmd, drive[0], drive[1], w.b)
+        m_s = drive[2]
+        bas00 = 0.0
+        bas10 = 0.0
+        bal00 = 0.0
+        bal01 = 0.0
+        ba0 = 0.0
+        for i in range(f):
+            bas00 += B[i, 0] * Y[i, 1]
+            bas10 += B[i, 1] * Y[i, 1]
+            bal00 += B[i, 0] * Y[i, 2]
+            bal01 += B[i, 0] * Y[i, 3]
+            ba0 += B[i, 0] * Y[i, 0]
+        bas01 = B[1, 0] * as1
+        bas11 = B[1, 1] * as1
+        bal10 = B[1, 1] * Y[1, 2]
+        bal11 = B[1, 1] * Y[1, 3]
+        ba1 = B[1, 1] * Y[1, 0]
+        A = w.A
+        b = w.b
+        # drive rows: (M_ss + m_s - B^T A_s) s'' - (B^T A_l + c_s^T) lambda = rhs_s + B^T a0
+        fr0 = drive[3] * np.tanh(x[2 * f + 2] / drive[5]) + drive[4] * x[2 * f + 2]
+        fr1 = drive[3] * np.tanh(x[2 * f + 3] / drive[5]) + drive[4] * x[2 * f + 3]
+        b0 = m_s * a[0] - fr0 + fs[0] + ba0
+        b1 = m_s * a[1] - fr1 + fs[1] + ba1
+        A[0, 0] = c.m_long + m_s - bas00
+        A[0, 1] = -bas01
+        A[0, 2] = -bal00 - 1.0
+        A[0, 3] = -bal01
+        A[1, 0] = -bas10
+        A[1, 1] = c.m_short + m_s - bas11
+        A[1, 2] = -bal10 + 1.0
+        A[1, 3] = -bal11
+        # constraint rows: (C A_s + c_s) s'' + C A_l lambda = -g - C a0
+        A[2, 0] = cas00
+        A[2, 1] = cas01
+        A[2, 2] = cal00
+        A[2, 3] = cal01
+        A[3, 0] = cas10
+        A[3, 1] = cas11
+        A[3, 2] = cal10
+        A[3, 3] = cal11
+        b[0] = b0
+        b[1] = b1
+        b[2] = -g[0] - ca0
+        b[3] = -g[1] - ca1
+        solve_linear_inplace(A, b)
+        sdd[0] = b[0]
+        sdd[1] = b[1]
+        lam[0] = b[2]
+        lam[1] = b[3]
+    else:
+        _tracking_acceleration(tau, x, f, cmd, drive[6], drive[7], sdd)
+        r0 = -g[0] - ca0 - cas00 * sdd[0] - cas01 * sdd[1]
+        r1 = -g[1] - ca1 - cas10 * sdd[0] - cas11 * sdd[1]
+        det = cal00 * cal11 - cal01 * cal10
+        lam[0] = (cal11 * r0 - cal01 * r1) / det
+        lam[1] = (cal00 * r1 - cal10 * r0) / det
+    qdd = w.qdd
+    for i in range(f):
+        qdd[i] = Y[i, 0] + Y[i, 1] * sdd[0] + Y[i, 2] * lam[0] + Y[i, 3] * lam[1]
+    qdd[1] += as1 * sdd[1]
+    F = drive_reaction_forces_from_terms(B, fs, qdd, sdd, lam, c, w.F)
     for i in range(f):
         xd[i] = qd[i]
         xd[f + i] = qdd[i]
-    xd[2 * f] = sd[0]
-    xd[2 * f + 1] = sd[1]
+    xd[2 * f] = x[2 * f + 2]
+    xd[2 * f + 1] = x[2 * f + 3]
     xd[2 * f + 2] = sdd[0]
     xd[2 * f + 3] = sdd[1]
-    xd[2 * f + 4] = F[0] * sd[0] + F[1] * sd[1]
-    return xd, qdd, sdd, lam, F
+    xd[2 * f + 4] = F[0] * x[2 * f + 2] + F[1] * x[2 * f + 3]
+    return xd
 
 
 @njit
-def rk4_step(x, cmd, h, n_sub, drive_mode, drive, c, newton_iter, tol):
-    """Advance one sample (n_sub classical RK4 sub-steps of h) and close the constraints.
+def rk4_step(x, cmd, h, n_sub, drive_mode, drive, c, newton_iter, tol, w):
+    """Advance x in place by one sample (n_sub classical RK4 sub-steps of h), then close the
+    constraints where their residual exceeds tol.
 
-    Returns (x_new, position residual, velocity residual, Newton iterations, converged,
-    s'' at the start of the sample, F_mech at the start of the sample).
+    Returns (position residual, velocity residual, Newton iterations, converged); s'' and F_mech
+    at the start of the sample are left in w.sdd0 and w.F0.
     """
-    n = c.phi_J.shape[0]
-    f = n + 2
-    sdd0 = np.zeros(2)
-    F0 = np.zeros(2)
+    nx = x.shape[0]
+    f = (nx - 5) // 2
     tau = 0.0
+    xt = w.xt
     for sub in range(n_sub):
-        k1, _, sdd_a, _, F_a = rig_rhs(x, tau, cmd, drive_mode, drive, c)
+        rig_rhs(x, tau, cmd, drive_mode, drive, c, w, w.k1)
         if sub == 0:
-            sdd0 = sdd_a
-            F0 = F_a
-        k2 = rig_rhs(x + 0.5 * h * k1, tau + 0.5 * h, cmd, drive_mode, drive, c)[0]
-        k3 = rig_rhs(x + 0.5 * h * k2, tau + 0.5 * h, cmd, drive_mode, drive, c)[0]
-        k4 = rig_rhs(x + h * k3, tau + h, cmd, drive_mode, drive, c)[0]
-        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            w.sdd0[0] = w.sdd[0]
+            w.sdd0[1] = w.sdd[1]
+            w.F0[0] = w.F[0]
+            w.F0[1] = w.F[1]
+        for i in range(nx):
+            xt[i] = x[i] + 0.5 * h * w.k1[i]
+        rig_rhs(xt, tau + 0.5 * h, cmd, drive_mode, drive, c, w, w.k2)
+        for i in range(nx):
+            xt[i] = x[i] + 0.5 * h * w.k2[i]
+        rig_rhs(xt, tau + 0.5 * h, cmd, drive_mode, drive, c, w, w.k3)
+        for i in range(nx):
+            xt[i] = x[i] + h * w.k3[i]
+        rig_rhs(xt, tau + h, cmd, drive_mode, drive, c, w, w.k4)
+        for i in range(nx):
+            x[i] += (h / 6.0) * (w.k1[i] + 2.0 * w.k2[i] + 2.0 * w.k3[i] + w.k4[i])
         tau += h
     q = x[:f]
     qd = x[f:2 * f]
     s = x[2 * f:2 * f + 2]
     sd = x[2 * f + 2:2 * f + 4]
+    r = constraints_into(q, s, c, w.r2)
+    rp = max(abs(r[0]), abs(r[1]))
+    r = constraint_velocity_residual_into(q, qd, sd, c, w.r2)
+    rv = max(abs(r[0]), abs(r[1]))
+    if rp <= tol and rv <= tol:
+        return rp, rv, 0, True
     Qc, _, Rc = tangent_basis(q, c)
     q2, qd2, it, rp, rv, ok = close_constraints(q, qd, s, sd, Qc, Rc, c, newton_iter, tol)
-    xn = x.copy()
-    xn[:f] = q2
-    xn[f:2 * f] = qd2
-    return xn, rp, rv, it, ok, sdd0, F0
+    for i in range(f):
+        x[i] = q2[i]
+        x[f + i] = qd2[i]
+    return rp, rv, it, ok
 
 
 @njit
@@ -192,9 +266,9 @@ def rk4_run(x0, cmds, h, n_sub, drive_mode, drive, c, newton_iter, tol):
     X = np.empty((N, x0.shape[0]))
     R = np.empty(N)
     x = x0.copy()
+    w = make_workspace((x0.shape[0] - 5) // 2)
     for k in range(N):
-        x, rp, rv, _, _, _, _ = rk4_step(x, cmds[k], h, n_sub, drive_mode, drive, c,
-                                         newton_iter, tol)
+        rp, rv, _, _ = rk4_step(x, cmds[k], h, n_sub, drive_mode, drive, c, newton_iter, tol, w)
         X[k] = x
         R[k] = max(rp, rv)
     return X, R

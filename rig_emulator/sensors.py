@@ -75,14 +75,23 @@ class SensorParameters:
 @njit
 def sensor_sample(s, kappa, offset, outlier_left, outlier_value, normals, uniforms, p):
     """One sample of encoder and gauge readings; updates offset and outlier state in place."""
-    n_g = kappa.shape[0]
     s_meas = np.empty(2)
+    k_meas = np.empty(kappa.shape[0])
+    sensor_sample_into(s, kappa, offset, outlier_left, outlier_value, normals, uniforms, p,
+                       s_meas, k_meas)
+    return s_meas, k_meas
+
+
+@njit
+def sensor_sample_into(s, kappa, offset, outlier_left, outlier_value, normals, uniforms, p,
+                       s_meas, k_meas):
+    """:func:`sensor_sample` writing into s_meas (2,) and k_meas (n_gauges,)."""
+    n_g = kappa.shape[0]
     for i in range(2):
         v = s[i] + p[1] * normals[i]
         if p[0] > 0.0:
             v = np.round(v / p[0]) * p[0]
         s_meas[i] = v
-    k_meas = np.empty(n_g)
     for g in range(n_g):
         offset[g] += p[3] * normals[5 + g]
         if outlier_left[g] == 0 and uniforms[g] < p[4]:
@@ -96,7 +105,6 @@ def sensor_sample(s, kappa, offset, outlier_left, outlier_value, normals, unifor
             out = outlier_value[g]
             outlier_left[g] -= 1
         k_meas[g] = kappa[g] + offset[g] + p[2] * normals[2 + g] + out
-    return s_meas, k_meas
 
 
 class SensorNoise:
