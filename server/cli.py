@@ -1,0 +1,532 @@
+"""The ``flexrig`` command line: ``modes``, ``simulate``, ``compare-models``, ``bench``.
+
+Every subcommand validates all of its arguments before it runs anything (and before it creates a
+``--record`` file); a bad argument prints one message to stderr and exits with code 2.  With
+``--json`` exactly one JSON object goes to stdout (non-finite numbers become ``null``); anything
+else the libraries might print while computing is sent to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import re
+import sys
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from estimator_core.modes import MAX_MODES, MODE_FAMILIES
+from estimator_core.params import RigParameters
+from estimator_core.trajectories import (
+    CircleTrajectory,
+    LineTrajectory,
+    PointToPointTrajectory,
+    validate_trajectory,
+)
+
+PROG = "flexrig"
+TRAJECTORY_TYPES = ("line", "circle", "p2p")
+SENSOR_PROFILES = ("default", "clean")
+DRIVE_MODES = ("servo", "ideal")
+SCALE_RANGE = (0.5, 2.0)
+
+# defaults per trajectory type (m, s); the line is the paper's case, circle and p2p start at home
+TRAJECTORY_DEFAULTS: dict[str, dict[str, Any]] = {
+    "line": {"start": (0.40, 0.80), "end": (0.55, 0.70), "duration": 0.5, "hold": 1.0},
+    "circle": {"center": (0.40, 0.75), "radius": 0.05, "duration": 2.0, "turns": 1.0,
+               "hold": 1.0},
+    "p2p": {"waypoints": ((0.40, 0.80), (0.50, 0.75), (0.45, 0.70)), "duration": 1.5,
+            "hold": 1.0},
+}
+# which trajectory options each type takes (dest names)
+TRAJECTORY_OPTIONS: dict[str, tuple[str, ...]] = {
+    t: tuple(d) for t, d in TRAJECTORY_DEFAULTS.items()
+}
+_ALL_TRAJECTORY_OPTIONS = ("start", "end", "center", "radius", "turns", "waypoints", "duration",
+                           "hold")
+
+_VALUE_OPTIONS: set[str] = set()  # options that take a value (for negative-number values)
+_NEGATIVE_VALUE = re.compile(r"^-(\d|\.\d)")
+
+
+# ----------------------------------------------------------------------------- parsing helpers
+
+
+class _Parser(argparse.ArgumentParser):
+    """One-line error messages: what was wrong, and where to look for what is allowed."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
+def _finite(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    return value
+
+
+def _positive(text: str) -> float:
+    value = _finite(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+    return value
+
+
+def _non_negative(text: str) -> float:
+    value = _finite(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return value
+
+
+def _scale(text: str) -> float:
+    value = _finite(text)
+    lo, hi = SCALE_RANGE
+    if not lo <= value <= hi:
+        raise argparse.ArgumentTypeError(f"must lie in [{lo}, {hi}], got {text!r}")
+    return value
+
+
+def _integer(text: str, lo: int, hi: int | None = None) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < lo or (hi is not None and value > hi):
+        allowed = f"in {lo}..{hi}" if hi is not None else f">= {lo}"
+        raise argparse.ArgumentTypeError(f"must be an integer {allowed}, got {text!r}")
+    return value
+
+
+def _n_modes(text: str) -> int:
+    return _integer(text, 1, MAX_MODES)
+
+
+def _seed(text: str) -> int:
+    return _integer(text, 0)
+
+
+def _repeats(text: str) -> int:
+    return _integer(text, 1)
+
+
+def _point(text: str) -> tuple[float, float]:
+    parts = text.split(",")
+    if len(parts) != 2:
+        raise argparse.ArgumentTypeError(
+            f"expected X,Y in m (two numbers separated by a comma), got {text!r}")
+    try:
+        x, y = (float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected X,Y in m (two numbers separated by a comma), got {text!r}") from None
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise argparse.ArgumentTypeError(f"X,Y must be finite numbers, got {text!r}")
+    return (x, y)
+
+
+def _waypoints(text: str) -> tuple[tuple[float, float], ...]:
+    items = [p for p in text.split(";") if p.strip()]
+    if len(items) < 2:
+        raise argparse.ArgumentTypeError(
+            f"expected at least two points 'X,Y;X,Y;...' in m, got {text!r}")
+    points = []
+    for i, item in enumerate(items):
+        try:
+            points.append(_point(item.strip()))
+        except argparse.ArgumentTypeError as err:
+            raise argparse.ArgumentTypeError(f"waypoint {i + 1}: {err}") from None
+    return tuple(points)
+
+
+def _add_value(parser: argparse.ArgumentParser, *names: str, **kwargs: Any) -> None:
+    _VALUE_OPTIONS.update(names)
+    parser.add_argument(*names, **kwargs)
+
+
+def _join_negative_values(argv: Sequence[str]) -> list[str]:
+    """``--start -0.1,0.8`` -> ``--start=-0.1,0.8`` (argparse takes '-0.1,0.8' for an option)."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        tok = argv[i]
+        if (tok in _VALUE_OPTIONS and i + 1 < len(argv)
+                and _NEGATIVE_VALUE.match(argv[i + 1])):
+            out.append(f"{tok}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(tok)
+        i += 1
+    return out
+
+
+def _xy(point: tuple[float, float]) -> str:
+    return f"{point[0]:g},{point[1]:g}"
+
+
+def _add_json(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", action="store_true",
+                        help="print exactly one JSON object on stdout (non-finite numbers -> null)")
+
+
+def _add_model_options(parser: argparse.ArgumentParser) -> None:
+    _add_value(parser, "--n-modes", type=_n_modes, default=None, metavar="N",
+               help=f"number of elastic modes of the long link, 1..{MAX_MODES}")
+    _add_value(parser, "--family", choices=MODE_FAMILIES, default="pinned",
+               help="mode family: 'pinned' (drives-locked modes, w(0) = w(l_J) = 0) or "
+                    "'clamped' (cantilever modes with the tip mass); default pinned")
+
+
+def _add_trajectory_options(parser: argparse.ArgumentParser) -> None:
+    d = TRAJECTORY_DEFAULTS
+    g = parser.add_argument_group(
+        "trajectory", "desired end-effector motion (rest-to-rest C^3 profile, holds before and "
+        "after); values in m and s. A negative first value needs no '=': --start -0.1,0.8")
+    _add_value(g, "--trajectory", choices=TRAJECTORY_TYPES, default="line",
+               help="line | circle | p2p (point-to-point through waypoints); default line")
+    line, circle, p2p = d["line"], d["circle"], d["p2p"]
+    _add_value(g, "--start", type=_point, metavar="X,Y",
+               help=f"line: start point (default {_xy(line['start'])} = home)")
+    _add_value(g, "--end", type=_point, metavar="X,Y",
+               help=f"line: end point (default {_xy(line['end'])})")
+    _add_value(g, "--center", type=_point, metavar="X,Y",
+               help=f"circle: centre (default {_xy(circle['center'])}; the circle starts at "
+                    "its top point)")
+    _add_value(g, "--radius", type=_positive, metavar="R",
+               help=f"circle: radius > 0 (default {circle['radius']:g})")
+    _add_value(g, "--turns", type=_positive, metavar="N",
+               help=f"circle: number of turns > 0 (default {circle['turns']:g})")
+    wps = ";".join(_xy(p) for p in p2p["waypoints"])
+    _add_value(g, "--waypoints", type=_waypoints, metavar="'X,Y;X,Y;...'",
+               help=f"p2p: at least two points, stopping at each (default '{wps}'; quote it "
+                    "for the shell)")
+    _add_value(g, "--duration", type=_positive, metavar="S",
+               help=f"motion time > 0 without the holds (default: line {line['duration']:g}, "
+                    f"circle {circle['duration']:g}, p2p {p2p['duration']:g})")
+    _add_value(g, "--hold", type=_non_negative, metavar="S",
+               help="hold >= 0 before and after the motion, every type (default 1)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog=PROG,
+        description="Live estimation monitoring for a flexible parallel manipulator "
+                    "(after Morlock, Schröck, Burkhardt, Seifried, IFAC 2017).")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True,
+                                parser_class=_Parser)
+
+    p = sub.add_parser("modes", help="eigenfrequencies of the drives-locked mechanism",
+                       description="Natural frequencies and damping ratios of the "
+                                   "drives-locked mechanism at the home pose.")
+    _add_model_options(p)
+    _add_json(p)
+    p.set_defaults(func=_cmd_modes, _parser=p)
+
+    p = sub.add_parser("simulate", help="open-loop feedforward run on the emulated rig",
+                       description="Run the rigid-model feedforward of a trajectory open loop "
+                                   "on the emulated rig and report the tracking figures.")
+    _add_trajectory_options(p)
+    g = p.add_argument_group("emulated rig")
+    _add_model_options(g)
+    _add_value(g, "--seed", type=_seed, default=0, metavar="S",
+               help="seed of the sensor noise generator, integer >= 0 (default 0)")
+    _add_value(g, "--sensors", choices=SENSOR_PROFILES, default="default",
+               help="sensor profile: 'default' (noise, offsets, outliers) or 'clean'")
+    _add_value(g, "--drives", choices=DRIVE_MODES, default="servo",
+               help="drive model: 'servo' (30 Hz cascade with friction and the mechanism's "
+                    "load) or 'ideal' (s follows the command)")
+    lo, hi = SCALE_RANGE
+    _add_value(g, "--truth-ei-scale", type=_scale, default=1.0, metavar="F",
+               help=f"bending stiffness factor of the truth only, in [{lo}, {hi}] (default 1)")
+    _add_value(g, "--truth-ee-mass-scale", type=_scale, default=1.0, metavar="F",
+               help=f"end-effector mass/inertia factor of the truth only, in [{lo}, {hi}] "
+                    "(default 1)")
+    _add_value(g, "--record", metavar="FILE.csv", default=None,
+               help="write one CSV row per sample (t, drives, end-effector, curvatures, ...)")
+    _add_json(p)
+    p.set_defaults(func=_cmd_simulate, _parser=p)
+
+    p = sub.add_parser("compare-models", help="1-mode vs 6-mode model under the same feedforward",
+                       description="The paper's Fig. 3: end-effector deviation between the "
+                                   "1-mode and the 6-mode model under the same feedforward "
+                                   "(ideal drives, clean sensors), and the rms curvature "
+                                   "modes 2-6 put into each gauge.")
+    _add_trajectory_options(p)
+    _add_json(p)
+    p.set_defaults(func=_cmd_compare_models, _parser=p)
+
+    p = sub.add_parser("bench", help="time the emulator per sample at n_e = 1 and 6",
+                       description="Median wall time per sample of the emulated rig at n_e = 1 "
+                                   "and 6, on batches of 40 samples of the default line's "
+                                   "feedforward.")
+    _add_value(p, "--repeats", type=_repeats, default=None, metavar="N",
+               help="timed batches per measurement, integer >= 1 (default 500)")
+    _add_json(p)
+    p.set_defaults(func=_cmd_bench, _parser=p)
+    return parser
+
+
+# ----------------------------------------------------------------------------- output
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        v = float(value)
+        return v if math.isfinite(v) else None
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+def _format(value: Any) -> str:
+    if isinstance(value, dict):
+        return ", ".join(f"{k}={_format(v)}" for k, v in value.items())
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_format(v) for v in value) + "]"
+    if isinstance(value, (float, np.floating)):
+        return f"{float(value):.6g}"
+    return "-" if value is None else str(value)
+
+
+def _print_table(rows: dict[str, Any]) -> None:
+    width = max((len(k) for k in rows), default=0)
+    for key, value in rows.items():
+        print(f"  {key:<{width}}  {_format(value)}")
+
+
+def _emit(args: argparse.Namespace, result: dict, text: Callable[[dict], None]) -> None:
+    if args.json:
+        print(json.dumps(_jsonable(result), indent=2, allow_nan=False))
+    else:
+        text(result)
+
+
+@contextlib.contextmanager
+def _stdout_to_stderr(active: bool) -> Iterator[None]:
+    """While computing with --json, send whatever is printed (Python or C level) to stderr."""
+    if not active:
+        yield
+        return
+    saved = None
+    try:
+        sys.stdout.flush()
+        saved = os.dup(1)
+        os.dup2(2, 1)
+    except (OSError, ValueError, AttributeError):
+        saved = None
+    try:
+        with contextlib.redirect_stdout(sys.stderr):
+            yield
+    finally:
+        if saved is not None:
+            with contextlib.suppress(OSError, ValueError, AttributeError):
+                sys.stderr.flush()
+            os.dup2(saved, 1)
+            os.close(saved)
+
+
+def _fail(args: argparse.Namespace, message: str) -> None:
+    """A validation error: one line on stderr, exit code 2 (raises SystemExit)."""
+    args._parser.error(message)
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def _trajectory_from_args(args: argparse.Namespace):
+    """The trajectory and its echo; raises SystemExit(2) on a bad or infeasible trajectory."""
+    kind = args.trajectory
+    allowed = TRAJECTORY_OPTIONS[kind]
+    for name in _ALL_TRAJECTORY_OPTIONS:
+        if getattr(args, name) is not None and name not in allowed:
+            takes = ", ".join("--" + a for a in allowed)
+            users = [t for t in TRAJECTORY_TYPES if name in TRAJECTORY_OPTIONS[t]]
+            _fail(args, f"--{name} applies to --trajectory {' / '.join(users)} only; "
+                        f"--trajectory {kind} takes {takes}")
+    opts = {name: (getattr(args, name) if getattr(args, name) is not None else default)
+            for name, default in TRAJECTORY_DEFAULTS[kind].items()}
+    hold = opts["hold"]
+    try:
+        if kind == "line":
+            traj = LineTrajectory(start=opts["start"], end=opts["end"],
+                                  duration=opts["duration"], hold_before=hold, hold_after=hold)
+        elif kind == "circle":
+            traj = CircleTrajectory(center=opts["center"], radius=opts["radius"],
+                                    duration=opts["duration"], turns=opts["turns"],
+                                    hold_before=hold, hold_after=hold)
+        else:
+            traj = PointToPointTrajectory(waypoints=opts["waypoints"],
+                                          duration=opts["duration"], hold_before=hold,
+                                          hold_after=hold)
+        validate_trajectory(RigParameters(), traj)
+    except ValueError as err:  # TrajectoryError, KinematicsError, ParameterError
+        _fail(args, f"invalid {kind} trajectory: {err}")
+    echo: dict[str, Any] = {"type": kind}
+    for name, value in opts.items():
+        echo[name] = ([list(p) for p in value] if name == "waypoints"
+                      else list(value) if isinstance(value, tuple) else value)
+    echo["total_duration_s"] = traj.total_duration
+    return traj, echo
+
+
+def _check_record_path(args: argparse.Namespace) -> Path | None:
+    if args.record is None:
+        return None
+    path = Path(args.record)
+    if not path.name or path.is_dir():
+        _fail(args, f"--record {args.record!r} is a directory; give a file name such as "
+                    "run.csv")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        _fail(args, f"--record {args.record!r}: directory {str(parent)!r} does not exist")
+    if not os.access(parent, os.W_OK):
+        _fail(args, f"--record {args.record!r}: directory {str(parent)!r} is not writable")
+    return path
+
+
+# ----------------------------------------------------------------------------- subcommands
+
+
+def _cmd_modes(args: argparse.Namespace) -> int:
+    from estimator_core.analysis import drives_locked_modes
+    from estimator_core.modes import modal_basis
+
+    n_modes = 6 if args.n_modes is None else args.n_modes
+    with _stdout_to_stderr(args.json):
+        modes = drives_locked_modes(modal_basis(RigParameters(), args.family, n_modes))
+    result = {
+        "frequencies_hz": [float(f) for f in modes.frequencies_hz],
+        "damping_ratios": [float(z) for z in modes.damping_ratios],
+        "family": args.family,
+        "n_modes": n_modes,
+    }
+
+    def text(r: dict) -> None:
+        print(f"drives-locked modes at the home pose ({r['family']} family, "
+              f"{r['n_modes']} modes)")
+        print(f"  {'mode':>4}  {'f [Hz]':>10}  {'zeta':>10}")
+        for i, (f, z) in enumerate(zip(r["frequencies_hz"], r["damping_ratios"],
+                                       strict=True)):
+            print(f"  {i + 1:>4}  {f:>10.4f}  {z:>10.5f}")
+
+    _emit(args, result, text)
+    return 0
+
+
+def _emulator_config(args: argparse.Namespace):
+    from rig_emulator.emulator import EmulatorConfig
+    from rig_emulator.sensors import SensorParameters
+
+    n_modes = 6 if args.n_modes is None else args.n_modes
+    try:
+        config = EmulatorConfig(n_modes=n_modes, family=args.family, drives=args.drives,
+                                sensors=SensorParameters.profile(args.sensors),
+                                ei_scale=args.truth_ei_scale,
+                                ee_mass_scale=args.truth_ee_mass_scale)
+    except ValueError as err:  # ParameterError
+        _fail(args, f"invalid emulator configuration: {err}")
+    echo = {"n_modes": n_modes, "family": args.family, "seed": args.seed,
+            "sensors": args.sensors, "drives": args.drives,
+            "truth_ei_scale": args.truth_ei_scale,
+            "truth_ee_mass_scale": args.truth_ee_mass_scale,
+            "record": args.record}
+    return config, echo
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from rig_emulator.openloop import simulate_open_loop, write_csv
+
+    trajectory, traj_echo = _trajectory_from_args(args)
+    config, config_echo = _emulator_config(args)
+    record = _check_record_path(args)
+    with _stdout_to_stderr(args.json):
+        run = simulate_open_loop(trajectory, config, np.random.default_rng(args.seed))
+        result = dict(run.metrics())
+        if record is not None:
+            write_csv(record, run.record_columns())
+    result["trajectory"] = traj_echo
+    result["config"] = config_echo
+
+    def text(r: dict) -> None:
+        print(f"open-loop run: {_format(r['trajectory'])}")
+        print(f"emulated rig: {_format(r['config'])}")
+        _print_table({k: v for k, v in r.items() if k not in ("trajectory", "config")})
+        if record is not None:
+            print(f"recorded {r['steps'] + 1} samples to {record}")
+
+    _emit(args, result, text)
+    return 0
+
+
+def _cmd_compare_models(args: argparse.Namespace) -> int:
+    from rig_emulator.openloop import compare_models
+
+    trajectory, traj_echo = _trajectory_from_args(args)
+    with _stdout_to_stderr(args.json):
+        result = dict(compare_models(trajectory))
+    result["trajectory"] = traj_echo
+
+    def text(r: dict) -> None:
+        print(f"1-mode vs 6-mode model, same feedforward: {_format(r['trajectory'])}")
+        _print_table({k: v for k, v in r.items() if k != "trajectory"})
+
+    _emit(args, result, text)
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from rig_emulator.bench import DEFAULT_BATCHES, run_benchmarks
+
+    repeats = DEFAULT_BATCHES if args.repeats is None else args.repeats
+    with _stdout_to_stderr(args.json):
+        result = run_benchmarks(repeats)
+
+    def text(r: dict) -> None:
+        print("emulator timing per sample [µs] (median over batches, p10/p90)")
+        _print_table(r)
+
+    _emit(args, result, text)
+    return 0
+
+
+# ----------------------------------------------------------------------------- entry point
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        args = parser.parse_args(_join_negative_values(argv))
+        return int(args.func(args))
+    except SystemExit as exc:  # --help (0) and validation errors (2)
+        code = exc.code
+        if code is None:
+            return 0
+        if isinstance(code, int):
+            return code
+        print(code, file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
