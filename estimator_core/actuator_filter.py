@@ -1,0 +1,201 @@
+"""Actuator filters, eqs. (14)-(15): one UKF per drive on Singer's acceleration model.
+
+State [s, s', s''] of each drive; s'' is a first-order Markov process with time constant 1/alpha
+(Singer 1970), alpha = 10/7 s^-1 as in the paper. The transition (14) is used as printed; the
+process noise Q is Singer's discrete-time covariance, computed exactly by Van Loan's matrix
+exponential (Singer's closed form loses all digits to cancellation at alpha T = 3.6e-4).
+Measurement (15): the encoder position with its noise (white noise and quantisation).
+
+The outputs s, s', s'' and their covariance are the DAE UKF's rheonomic inputs (s, s') and its
+input u = s''. The filters never see the drive commands.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import scipy.linalg as sla
+
+from ._jit import njit
+from .params import ParameterError
+from .ukf import merwe_weights, sigma_points_into, unscented_cov_into, unscented_mean_into
+
+
+@dataclass(frozen=True)
+class ActuatorFilterParameters:
+    """Singer-model UKF of one drive (SI units)."""
+
+    alpha: float = 10.0 / 7.0  # 1/s, inverse manoeuvre time constant (paper)
+    sigma_m: float = 20.0  # m/s^2, manoeuvre (acceleration) standard deviation
+    sigma_encoder: float = math.sqrt(1e-12 + 1e-12 / 12.0)  # m: 1 um noise + 1 um quantisation
+    T: float = 0.25e-3  # s
+    sigma_alpha: float = 1.0  # Merwe scaled sigma points
+    sigma_beta: float = 2.0
+    sigma_kappa: float = 0.0
+    P0_position: float = 1e-6  # m, initial standard deviations
+    P0_velocity: float = 1e-3  # m/s
+    P0_acceleration: float = 1e-1  # m/s^2
+
+    def __post_init__(self) -> None:
+        for name in ("alpha", "sigma_m", "sigma_encoder", "T", "P0_position", "P0_velocity",
+                     "P0_acceleration"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ParameterError(f"ActuatorFilterParameters.{name} must be finite and > 0, "
+                                     f"got {v!r}")
+        merwe_weights(3, self.sigma_alpha, self.sigma_beta, self.sigma_kappa)
+
+    def transition(self) -> np.ndarray:
+        """F of eq. (14)."""
+        a, T = self.alpha, self.T
+        e = math.exp(-a * T)
+        return np.array([
+            [1.0, T, (a * T + math.expm1(-a * T)) / a**2],
+            [0.0, 1.0, -math.expm1(-a * T) / a],
+            [0.0, 0.0, e],
+        ])
+
+    def process_noise(self) -> np.ndarray:
+        """Singer's Q: int_0^T e^{A t} G (2 alpha sigma_m^2) G^T e^{A^T t} dt (Van Loan)."""
+        A = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, -self.alpha]])
+        GqG = np.zeros((3, 3))
+        GqG[2, 2] = 2.0 * self.alpha * self.sigma_m**2
+        M = np.zeros((6, 6))
+        M[:3, :3] = -A
+        M[:3, 3:] = GqG
+        M[3:, 3:] = A.T
+        E = sla.expm(M * self.T)
+        F = E[3:, 3:].T
+        Q = F @ E[:3, 3:]
+        return 0.5 * (Q + Q.T)
+
+    def initial_covariance(self) -> np.ndarray:
+        return np.diag([self.P0_position**2, self.P0_velocity**2, self.P0_acceleration**2])
+
+
+class ActuatorFilterModel(NamedTuple):
+    """Arrays of the two filters for the kernel."""
+
+    F: np.ndarray  # (3, 3)
+    Q: np.ndarray  # (3, 3)
+    R: float
+    Wm: np.ndarray  # (7,)
+    Wc: np.ndarray
+    scale: float
+
+
+class ActuatorWork(NamedTuple):
+    X: np.ndarray  # (7, 3) sigma points
+    Xf: np.ndarray  # (7, 3) propagated
+    L: np.ndarray  # (3, 3)
+    xm: np.ndarray  # (3,)
+    Pm: np.ndarray  # (3, 3)
+    Y: np.ndarray  # (7, 1)
+    ym: np.ndarray  # (1,)
+    Pxy: np.ndarray  # (3, 1)
+    Pyy: np.ndarray  # (1, 1)
+
+
+def actuator_model(p: ActuatorFilterParameters) -> ActuatorFilterModel:
+    w = merwe_weights(3, p.sigma_alpha, p.sigma_beta, p.sigma_kappa)
+    return ActuatorFilterModel(np.ascontiguousarray(p.transition()),
+                               np.ascontiguousarray(p.process_noise()), float(p.sigma_encoder**2),
+                               w.Wm, w.Wc, w.scale)
+
+
+@njit
+def make_actuator_work():
+    return ActuatorWork(np.zeros((7, 3)), np.zeros((7, 3)), np.zeros((3, 3)), np.zeros(3),
+                        np.zeros((3, 3)), np.zeros((7, 1)), np.zeros(1), np.zeros((3, 1)),
+                        np.zeros((1, 1)))
+
+
+@njit
+def singer_ukf_step(x, P, y, m, w):
+    """One UKF step (predict with (14), update with (15)) of one drive, in place.
+
+    x (3,), P (3, 3); y the encoder reading (NaN: no update). Returns (updated, repairs).
+    """
+    repairs = sigma_points_into(x, P, m.scale, w.L, w.X, 1e-30)
+    for i in range(7):
+        for a in range(3):
+            acc = 0.0
+            for b in range(3):
+                acc += m.F[a, b] * w.X[i, b]
+            w.Xf[i, a] = acc
+    unscented_mean_into(w.Xf, m.Wm, w.xm)
+    unscented_cov_into(w.Xf, w.xm, w.Xf, w.xm, m.Wc, w.Pm)
+    for a in range(3):
+        for b in range(3):
+            w.Pm[a, b] += m.Q[a, b]
+    # new sigma points from the prior (as filterpy and the paper do)
+    repairs += sigma_points_into(w.xm, w.Pm, m.scale, w.L, w.X, 1e-30)
+    if not np.isfinite(y):
+        for a in range(3):
+            x[a] = w.xm[a]
+            for b in range(3):
+                P[a, b] = w.Pm[a, b]
+        return False, repairs
+    for i in range(7):
+        w.Y[i, 0] = w.X[i, 0]
+    unscented_mean_into(w.Y, m.Wm, w.ym)
+    unscented_cov_into(w.Y, w.ym, w.Y, w.ym, m.Wc, w.Pyy)
+    S = w.Pyy[0, 0] + m.R
+    unscented_cov_into(w.X, w.xm, w.Y, w.ym, m.Wc, w.Pxy)
+    nu = y - w.ym[0]
+    for a in range(3):
+        x[a] = w.xm[a] + w.Pxy[a, 0] / S * nu
+    for a in range(3):
+        for b in range(3):
+            P[a, b] = w.Pm[a, b] - w.Pxy[a, 0] * w.Pxy[b, 0] / S
+    return True, repairs
+
+
+class ActuatorFilterState(NamedTuple):
+    x: np.ndarray  # (2, 3): per drive [s, s', s'']
+    P: np.ndarray  # (2, 3, 3)
+
+
+@njit
+def actuator_filters_step(x, P, y, m, w):
+    """Both drives: x (2, 3), P (2, 3, 3), y (2,) encoder readings. Returns (skipped, repairs)."""
+    skipped = 0
+    repairs = 0
+    for d in range(2):
+        ok, r = singer_ukf_step(x[d], P[d], y[d], m, w)
+        repairs += r
+        if not ok:
+            skipped += 1
+    return skipped, repairs
+
+
+class ActuatorFilters:
+    """Block: encoder positions in, drive estimates (s, s', s'') and covariances out."""
+
+    def __init__(self, params: ActuatorFilterParameters | None = None):
+        self.params = params or ActuatorFilterParameters()
+        self.model = actuator_model(self.params)
+        self._work = make_actuator_work()
+        self.x = np.zeros((2, 3))
+        self.P = np.zeros((2, 3, 3))
+        self.skipped = 0
+        self.repairs = 0
+
+    def reset(self, s0: np.ndarray) -> None:
+        """At rest at measured positions s0."""
+        self.x = np.zeros((2, 3))
+        self.x[:, 0] = np.asarray(s0, dtype=float).reshape(2)
+        self.P = np.repeat(self.params.initial_covariance()[None], 2, axis=0)
+        self.skipped = 0
+        self.repairs = 0
+
+    def step(self, s_meas: np.ndarray) -> np.ndarray:
+        """Filter one encoder sample (2,); returns the estimates (2, 3)."""
+        y = np.asarray(s_meas, dtype=float).reshape(2)
+        skipped, repairs = actuator_filters_step(self.x, self.P, y, self.model, self._work)
+        self.skipped += skipped
+        self.repairs += repairs
+        return self.x.copy()
