@@ -29,7 +29,7 @@ class ActuatorFilterParameters:
     """Singer-model UKF of one drive (SI units)."""
 
     alpha: float = 10.0 / 7.0  # 1/s, inverse manoeuvre time constant (paper)
-    sigma_m: float = 20.0  # m/s^2, manoeuvre (acceleration) standard deviation
+    sigma_m: float = 2.0  # m/s^2, manoeuvre (acceleration) standard deviation
     sigma_encoder: float = math.sqrt(1e-12 + 1e-12 / 12.0)  # m: 1 um noise + 1 um quantisation
     T: float = 0.25e-3  # s
     sigma_alpha: float = 1.0  # Merwe scaled sigma points
@@ -119,38 +119,51 @@ def singer_ukf_step(x, P, y, m, w):
 
     x (3,), P (3, 3); y the encoder reading (NaN: no update). Returns (updated, repairs).
     """
-    repairs = sigma_points_into(x, P, m.scale, w.L, w.X, 1e-30)
+    m_F = m.F
+    m_Q = m.Q
+    m_Wc = m.Wc
+    m_Wm = m.Wm
+    w_L = w.L
+    w_Pm = w.Pm
+    w_Pxy = w.Pxy
+    w_Pyy = w.Pyy
+    w_X = w.X
+    w_Xf = w.Xf
+    w_Y = w.Y
+    w_xm = w.xm
+    w_ym = w.ym
+    repairs = sigma_points_into(x, P, m.scale, w_L, w_X, 1e-30)
     for i in range(7):
         for a in range(3):
             acc = 0.0
             for b in range(3):
-                acc += m.F[a, b] * w.X[i, b]
-            w.Xf[i, a] = acc
-    unscented_mean_into(w.Xf, m.Wm, w.xm)
-    unscented_cov_into(w.Xf, w.xm, w.Xf, w.xm, m.Wc, w.Pm)
+                acc += m_F[a, b] * w_X[i, b]
+            w_Xf[i, a] = acc
+    unscented_mean_into(w_Xf, m_Wm, w_xm)
+    unscented_cov_into(w_Xf, w_xm, w_Xf, w_xm, m_Wc, w_Pm)
     for a in range(3):
         for b in range(3):
-            w.Pm[a, b] += m.Q[a, b]
+            w_Pm[a, b] += m_Q[a, b]
     # new sigma points from the prior (as filterpy and the paper do)
-    repairs += sigma_points_into(w.xm, w.Pm, m.scale, w.L, w.X, 1e-30)
+    repairs += sigma_points_into(w_xm, w_Pm, m.scale, w_L, w_X, 1e-30)
     if not np.isfinite(y):
         for a in range(3):
-            x[a] = w.xm[a]
+            x[a] = w_xm[a]
             for b in range(3):
-                P[a, b] = w.Pm[a, b]
+                P[a, b] = w_Pm[a, b]
         return False, repairs
     for i in range(7):
-        w.Y[i, 0] = w.X[i, 0]
-    unscented_mean_into(w.Y, m.Wm, w.ym)
-    unscented_cov_into(w.Y, w.ym, w.Y, w.ym, m.Wc, w.Pyy)
-    S = w.Pyy[0, 0] + m.R
-    unscented_cov_into(w.X, w.xm, w.Y, w.ym, m.Wc, w.Pxy)
-    nu = y - w.ym[0]
+        w_Y[i, 0] = w_X[i, 0]
+    unscented_mean_into(w_Y, m_Wm, w_ym)
+    unscented_cov_into(w_Y, w_ym, w_Y, w_ym, m_Wc, w_Pyy)
+    S = w_Pyy[0, 0] + m.R
+    unscented_cov_into(w_X, w_xm, w_Y, w_ym, m_Wc, w_Pxy)
+    nu = y - w_ym[0]
     for a in range(3):
-        x[a] = w.xm[a] + w.Pxy[a, 0] / S * nu
+        x[a] = w_xm[a] + w_Pxy[a, 0] / S * nu
     for a in range(3):
         for b in range(3):
-            P[a, b] = w.Pm[a, b] - w.Pxy[a, 0] * w.Pxy[b, 0] / S
+            P[a, b] = w_Pm[a, b] - w_Pxy[a, 0] * w_Pxy[b, 0] / S
     return True, repairs
 
 

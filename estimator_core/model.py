@@ -48,21 +48,31 @@ def _qe_dot(vec, q):
 @njit
 def mass_matrix(q, c):
     """Symmetric positive definite M(q) of (1a)."""
+    return mass_matrix_into(q, c, np.empty((q.shape[0], q.shape[0])))
+
+
+@njit
+def mass_matrix_into(q, c, M):
+    """M(q) of (1a) written into M (f x f)."""
     n = c.phi_J.shape[0]
-    f = n + 2
-    M = np.zeros((f, f))
+    M_ww = c.M_ww  # tuple fields hoisted: numba re-extracts (and refcounts) them in loops
+    M_ee = c.M_ee
+    m_ae = c.m_ae
+    for i in range(n + 2):
+        for j in range(n + 2):
+            M[i, j] = 0.0
     qMq = 0.0
     for i in range(n):
         acc = 0.0
         for j in range(n):
-            acc += c.M_ww[i, j] * q[2 + j]
+            acc += M_ww[i, j] * q[2 + j]
         qMq += q[2 + i] * acc
     M[0, 0] = c.J_xx + qMq + c.J_E
     for i in range(n):
-        M[0, 2 + i] = c.m_ae[i]
-        M[2 + i, 0] = c.m_ae[i]
+        M[0, 2 + i] = m_ae[i]
+        M[2 + i, 0] = m_ae[i]
         for j in range(n):
-            M[2 + i, 2 + j] = c.M_ee[i, j]
+            M[2 + i, 2 + j] = M_ee[i, j]
     M[1, 1] = c.I_2
     return M
 
@@ -76,25 +86,29 @@ def solve_mass_columns_into(q, R, c, Y):
     """
     n = c.phi_J.shape[0]
     k = R.shape[1]
+    M_ww = c.M_ww
+    u_ae = c.u_ae
+    M_ee_inv = c.M_ee_inv
+    I_2 = c.I_2
     qMq = 0.0
     for i in range(n):
         acc = 0.0
         for j in range(n):
-            acc += c.M_ww[i, j] * q[2 + j]
+            acc += M_ww[i, j] * q[2 + j]
         qMq += q[2 + i] * acc
     schur = c.m_aa_rigid_schur + qMq
     for col in range(k):
         ya = R[0, col]
         for i in range(n):
-            ya -= c.u_ae[i] * R[2 + i, col]
+            ya -= u_ae[i] * R[2 + i, col]
         ya /= schur
         Y[0, col] = ya
-        Y[1, col] = R[1, col] / c.I_2
+        Y[1, col] = R[1, col] / I_2
         for i in range(n):
             acc = 0.0
             for j in range(n):
-                acc += c.M_ee_inv[i, j] * R[2 + j, col]
-            Y[2 + i, col] = acc - c.u_ae[i] * ya
+                acc += M_ee_inv[i, j] * R[2 + j, col]
+            Y[2 + i, col] = acc - u_ae[i] * ya
     return Y
 
 
@@ -112,6 +126,9 @@ def solve_mass(q, r, c):
 def force_vector_into(q, qd, c, out):
     """f of (1a): Coriolis/centrifugal terms, elastic stiffness and Kelvin-Voigt damping."""
     n = c.phi_J.shape[0]
+    M_ww = c.M_ww
+    K_ee = c.K_ee
+    D_ee = c.D_ee
     ad = qd[0]
     fa = 0.0
     for i in range(n):
@@ -119,9 +136,9 @@ def force_vector_into(q, qd, c, out):
         kq = 0.0
         dq = 0.0
         for j in range(n):
-            mq += c.M_ww[i, j] * q[2 + j]
-            kq += c.K_ee[i, j] * q[2 + j]
-            dq += c.D_ee[i, j] * qd[2 + j]
+            mq += M_ww[i, j] * q[2 + j]
+            kq += K_ee[i, j] * q[2 + j]
+            dq += D_ee[i, j] * qd[2 + j]
         fa += mq * qd[2 + i]
         out[2 + i] = ad * ad * mq - kq - dq
     out[0] = -2.0 * ad * fa
@@ -138,14 +155,15 @@ def force_vector(q, qd, c):
 def input_matrix_into(q, c, B):
     """B(q) of (1a): generalised forces from the drive accelerations u = s''."""
     n = c.phi_J.shape[0]
+    S_phi = c.S_phi
     sa = np.sin(q[0])
     ca = np.cos(q[0])
-    B[0, 0] = sa * c.S_x + ca * _qe_dot(c.S_phi, q)
+    B[0, 0] = sa * c.S_x + ca * _qe_dot(S_phi, q)
     B[0, 1] = 0.0
     B[1, 0] = 0.0
     B[1, 1] = c.S_2 * np.sin(q[1])
     for i in range(n):
-        B[2 + i, 0] = sa * c.S_phi[i]
+        B[2 + i, 0] = sa * S_phi[i]
         B[2 + i, 1] = 0.0
     return B
 
@@ -174,17 +192,18 @@ def constraints(q, s, c):
 @njit
 def constraint_jacobian_into(q, c, C):
     """C = dc/dq (2 x f)."""
-    n = c.phi_J.shape[0]
+    phi_J = c.phi_J
+    n = phi_J.shape[0]
     sa = np.sin(q[0])
     ca = np.cos(q[0])
-    wJ = _qe_dot(c.phi_J, q)
+    wJ = _qe_dot(phi_J, q)
     C[0, 0] = -c.l_J * sa - wJ * ca
     C[1, 0] = c.l_J * ca - wJ * sa
     C[0, 1] = c.l_2 * np.sin(q[1])
     C[1, 1] = -c.l_2 * np.cos(q[1])
     for i in range(n):
-        C[0, 2 + i] = -sa * c.phi_J[i]
-        C[1, 2 + i] = ca * c.phi_J[i]
+        C[0, 2 + i] = -sa * phi_J[i]
+        C[1, 2 + i] = ca * phi_J[i]
     return C
 
 
@@ -281,10 +300,40 @@ def ee_velocity(q, qd, s, sd, c):
 
 
 @njit
+def ee_position_jacobian_into(q, qd, c, Gq, Gvq):
+    """d(end-effector position)/dq into Gq (2 x f) and d(end-effector velocity)/dq into Gvq.
+
+    d(velocity)/dq' equals d(position)/dq, and d(position)/ds = [e_x, 0].
+    """
+    phi_L = c.phi_L
+    n = phi_L.shape[0]
+    sa = np.sin(q[0])
+    ca = np.cos(q[0])
+    wL = _qe_dot(phi_L, q)
+    wLd = _qe_dot(phi_L, qd)
+    ad = qd[0]
+    Gq[0, 0] = -c.L * sa - wL * ca
+    Gq[1, 0] = c.L * ca - wL * sa
+    Gq[0, 1] = 0.0
+    Gq[1, 1] = 0.0
+    Gvq[0, 0] = ad * (-c.L * ca + wL * sa) - wLd * ca
+    Gvq[1, 0] = ad * (-c.L * sa - wL * ca) - wLd * sa
+    Gvq[0, 1] = 0.0
+    Gvq[1, 1] = 0.0
+    for i in range(n):
+        Gq[0, 2 + i] = -sa * phi_L[i]
+        Gq[1, 2 + i] = ca * phi_L[i]
+        Gvq[0, 2 + i] = -ad * ca * phi_L[i]
+        Gvq[1, 2 + i] = -ad * sa * phi_L[i]
+    return Gq, Gvq
+
+
+@njit
 def curvature_into(q, c, out):
     """Curvature at the strain gauges, kappa = C_kappa q_e, eqs. (2)-(3)."""
-    for g in range(c.C_kappa.shape[0]):
-        out[g] = _qe_dot(c.C_kappa[g], q)
+    C_kappa = c.C_kappa
+    for g in range(C_kappa.shape[0]):
+        out[g] = _qe_dot(C_kappa[g], q)
     return out
 
 

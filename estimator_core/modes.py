@@ -60,6 +60,11 @@ class ModelConstants(NamedTuple):
     M_ee_inv: np.ndarray  # (n, n) inverse of M_ee (constant)
     u_ae: np.ndarray  # (n,) M_ee^{-1} m_ae
     m_aa_rigid_schur: float  # J_xx + J_E - m_ae^T M_ee^{-1} m_ae
+    # quasi-static curvature of the modes left out (residual flexibility F_r of the FE beam):
+    # kappa_res = kr_s sin(alpha_1) s_1'' - kr_a alpha_1'' + kr_J (e_2 . lambda), per gauge
+    kr_s: np.ndarray  # (n_gauges,) C_kappa,FE F_r (load of a uniform e_2 acceleration)
+    kr_a: np.ndarray  # (n_gauges,) C_kappa,FE F_r (load of an angular acceleration)
+    kr_J: np.ndarray  # (n_gauges,) C_kappa,FE F_r (unit force at the joint along e_2)
 
 
 def _normalise_signs(Phi: np.ndarray) -> np.ndarray:
@@ -72,7 +77,7 @@ def _normalise_signs(Phi: np.ndarray) -> np.ndarray:
     return Phi
 
 
-def _family_eigenmodes(beam: BeamModel, family: str, n_modes: int):
+def _free_dofs(beam: BeamModel, family: str) -> np.ndarray:
     rig = beam.rig
     if family == "pinned":
         fixed = [beam.node_dof(0), beam.node_dof(rig.joint_node)]
@@ -80,7 +85,21 @@ def _family_eigenmodes(beam: BeamModel, family: str, n_modes: int):
         fixed = [beam.node_dof(0), beam.node_dof(0, slope=True)]
     else:
         raise ParameterError(f"mode family must be one of {MODE_FAMILIES}, got {family!r}")
-    free = np.array([d for d in range(beam.n_dof) if d not in fixed])
+    return np.array([d for d in range(beam.n_dof) if d not in fixed])
+
+
+def residual_flexibility(beam: BeamModel, family: str, omegas: np.ndarray,
+                         Phi: np.ndarray) -> np.ndarray:
+    """F_r = K^{-1} - Phi Omega^{-2} Phi^T on the family's boundary conditions (n_dof x n_dof):
+    the static compliance of every mode beyond the kept ones (mode-acceleration method)."""
+    free = _free_dofs(beam, family)
+    F = np.zeros((beam.n_dof, beam.n_dof))
+    F[np.ix_(free, free)] = np.linalg.inv(beam.K[np.ix_(free, free)])
+    return F - (Phi / omegas**2) @ Phi.T
+
+
+def _family_eigenmodes(beam: BeamModel, family: str, n_modes: int):
+    free = _free_dofs(beam, family)
     lam, vec = sla.eigh(beam.K[np.ix_(free, free)], beam.M[np.ix_(free, free)],
                         subset_by_index=[0, n_modes - 1])
     Phi = np.zeros((beam.n_dof, n_modes))
@@ -131,6 +150,20 @@ def modal_basis(rig: RigParameters, family: str = "pinned", n_modes: int = 1,
     M_ww = Phi.T @ beam.M_translational @ Phi
     M_ee = Phi.T @ beam.M @ Phi
     sym = lambda A: np.ascontiguousarray(0.5 * (A + A.T))  # noqa: E731
+    # loads of the left-out modes: uniform e_2 acceleration, angular acceleration about sled 1
+    # (rigid rotation field: values l, slopes 1), unit joint force along e_2
+    F_r = residual_flexibility(beam, family, omegas, Phi)
+    C_fe = beam.field_matrix(rig.gauge_positions, 2)
+    ones_w = np.zeros(beam.n_dof)
+    ones_w[0::2] = 1.0
+    rot = np.zeros(beam.n_dof)
+    rot[0::2] = np.arange(rig.n_elements + 1) * beam.h
+    rot[1::2] = 1.0
+    e_J = np.zeros(beam.n_dof)
+    e_J[beam.node_dof(rig.joint_node)] = 1.0
+    kr_s = C_fe @ F_r @ (beam.M_translational @ ones_w)
+    kr_a = C_fe @ F_r @ (beam.M @ rot)
+    kr_J = C_fe @ F_r @ e_J
     consts = ModelConstants(
         x_10=float(rig.x_10), x_20=float(rig.x_20), l_J=float(rig.l_J), l_2=float(rig.l_2),
         L=float(rig.L), m_long=float(m), S_x=float(S_x), J_xx=float(J_xx), J_E=float(rig.J_E),
@@ -147,6 +180,8 @@ def modal_basis(rig: RigParameters, family: str = "pinned", n_modes: int = 1,
         u_ae=np.ascontiguousarray(np.linalg.solve(sym(M_ee), l_w @ Phi + rig.J_E * tip_slope[0])),
         m_aa_rigid_schur=float(J_xx + rig.J_E - (l_w @ Phi + rig.J_E * tip_slope[0])
                                @ np.linalg.solve(sym(M_ee), l_w @ Phi + rig.J_E * tip_slope[0])),
+        kr_s=np.ascontiguousarray(kr_s), kr_a=np.ascontiguousarray(kr_a),
+        kr_J=np.ascontiguousarray(kr_J),
     )
     return ModalBasis(rig=rig, family=family, n_modes=n_modes, Phi=Phi, family_omegas=omegas,
                       omega_1_locked=float(omega_1), beta=float(beta), beam=beam,

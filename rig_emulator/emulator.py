@@ -15,6 +15,7 @@ from typing import NamedTuple
 import numpy as np
 
 from estimator_core._jit import njit
+from estimator_core.analysis import locked_matrices, rest_state
 from estimator_core.kinematics import inverse_kinematics, rigid_angles
 from estimator_core.model import (
     close_constraints,
@@ -66,7 +67,8 @@ class EmulatorConfig:
     servo: ServoParameters = field(default_factory=ServoParameters)
     ei_scale: float = 1.0
     ee_mass_scale: float = 1.0
-    substeps: int = 1  # RK4 sub-steps per sample
+    substeps: int | None = None  # RK4 sub-steps per sample; None: the fewest that keep
+    # every kept mode inside RK4's stability region (|lambda h| <= 2.5)
     newton_iterations: int = 6
     closure_tolerance: float = 1e-11  # closed when the residual exceeds it (< 1e-10 asked)
 
@@ -78,8 +80,10 @@ class EmulatorConfig:
                                  f"got {self.n_modes!r}")
         if self.drives not in DRIVE_MODES:
             raise ParameterError(f"drives must be one of {DRIVE_MODES}, got {self.drives!r}")
-        if not (isinstance(self.substeps, int) and 1 <= self.substeps <= 64):
-            raise ParameterError(f"substeps must be an integer in [1, 64], got {self.substeps!r}")
+        if self.substeps is not None and not (isinstance(self.substeps, int)
+                                              and 1 <= self.substeps <= 64):
+            raise ParameterError(f"substeps must be None or an integer in [1, 64], "
+                                 f"got {self.substeps!r}")
         _ = self.truth_rig  # validates the scales
 
     @property
@@ -186,6 +190,17 @@ def emulate_batch(x, cmds, normals, uniforms, offset, out_left, out_val, sensor_
     return Q, QD, S, SD, SDD, F, EE, EEV, K, W, R, SM, KM, bad
 
 
+def stable_substeps(basis: ModalBasis, T: float, limit: float = 2.5) -> int:
+    """Fewest RK4 sub-steps per sample with |lambda| h <= limit for every eigenvalue lambda of
+    the drives-locked mechanism (undamped or overdamped alike; RK4's region reaches 2.78)."""
+    q, _ = rest_state(basis)
+    Mr, Kr, Dr, _ = locked_matrices(basis, q)
+    m = Mr.shape[0]
+    lam = np.linalg.eigvals(np.block([[np.zeros((m, m)), np.eye(m)],
+                                      [-np.linalg.solve(Mr, Kr), -np.linalg.solve(Mr, Dr)]]))
+    return max(1, int(np.ceil(np.max(np.abs(lam)) * T / limit)))
+
+
 class RigEmulator:
     """Emulated rig block. Inputs: drive commands (s, s', s'') per sample. Outputs: measurements
     and truth after each sample. Deterministic for a seed."""
@@ -200,6 +215,7 @@ class RigEmulator:
         self.c = self.basis.constants
         self.f = config.n_modes + 2
         self.T = config.rig.T
+        self.substeps = config.substeps or stable_substeps(self.basis, self.T)
         self._noise = SensorNoise(rng)
         sp = config.sensors
         self._sensor_p = sp.as_array(self.T)
@@ -297,7 +313,7 @@ class RigEmulator:
         x = self._x.copy()
         (Q, QD, S, SD, SDD, F, EE, EEV, K, W, R, SM, KM, bad) = emulate_batch(
             x, cmds, normals, uniforms, self._offset, self._out_left, self._out_val,
-            self._sensor_p, self.T / cfg.substeps, cfg.substeps, self._drive_mode, self._drive,
+            self._sensor_p, self.T / self.substeps, self.substeps, self._drive_mode, self._drive,
             self.c, cfg.newton_iterations, cfg.closure_tolerance)
         t = (self._k + 1 + np.arange(N)) * self.T
         self._x = x
