@@ -253,6 +253,15 @@ def build_parser() -> argparse.ArgumentParser:
                     "(default 1)")
     _add_value(g, "--record", metavar="FILE.csv", default=None,
                help="write one CSV row per sample (t, drives, end-effector, curvatures, ...)")
+    g = p.add_argument_group("estimator", "actuator UKFs + DAE UKF on the rig's measurements")
+    _add_value(g, "--estimator-modes", type=_n_modes, default=1, metavar="N",
+               help=f"elastic modes of the estimator's model, 1..{MAX_MODES} (default 1, the "
+                    "paper's; 1 mode uses the middle gauge, more use all three)")
+    _add_value(g, "--estimator-family", choices=MODE_FAMILIES, default="pinned",
+               help="mode family of the estimator's model (default pinned)")
+    _add_value(g, "--plot", metavar="OUT.png", default=None,
+               help="draw the Fig. 4/5 analogues (curvature measured/estimated/true, "
+                    "estimated vs true tracking error) to a PNG file")
     _add_json(p)
     p.set_defaults(func=_cmd_simulate, _parser=p)
 
@@ -404,6 +413,19 @@ def _check_record_path(args: argparse.Namespace) -> Path | None:
     return path
 
 
+def _check_plot_path(args: argparse.Namespace) -> Path | None:
+    if getattr(args, "plot", None) is None:
+        return None
+    path = Path(args.plot)
+    if path.suffix.lower() != ".png":
+        _fail(args, f"--plot {args.plot!r}: give a .png file name")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir() or not os.access(parent, os.W_OK):
+        _fail(args, f"--plot {args.plot!r}: directory {str(parent)!r} does not exist or is "
+                    "not writable")
+    return path
+
+
 # ----------------------------------------------------------------------------- subcommands
 
 
@@ -453,24 +475,50 @@ def _emulator_config(args: argparse.Namespace):
     return config, echo
 
 
+def _estimator_params(args: argparse.Namespace):
+    from estimator_core.dae_ukf import DaeUkfParameters
+    from estimator_core.estimator import EstimatorParameters
+
+    try:
+        params = EstimatorParameters(dae=DaeUkfParameters(n_modes=args.estimator_modes,
+                                                          family=args.estimator_family))
+    except ValueError as err:  # ParameterError
+        _fail(args, f"invalid estimator configuration: {err}")
+    dae = params.dae
+    echo = {"n_modes": dae.n_modes, "family": dae.family, "gauges": list(dae.used_gauges),
+            "integrator": dae.used_integrator, "static_correction": dae.used_static_correction}
+    return params, echo
+
+
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from rig_emulator.openloop import simulate_open_loop, write_csv
+    from rig_emulator.openloop import write_csv
+    from server.evaluation import simulate_with_estimator
 
     trajectory, traj_echo = _trajectory_from_args(args)
     config, config_echo = _emulator_config(args)
+    params, est_echo = _estimator_params(args)
     record = _check_record_path(args)
+    plot = _check_plot_path(args)
     with _stdout_to_stderr(args.json):
-        run = simulate_open_loop(trajectory, config, np.random.default_rng(args.seed))
-        result = dict(run.metrics())
+        estimated = simulate_with_estimator(trajectory, config, params,
+                                            np.random.default_rng(args.seed))
+        result = dict(estimated.metrics())
         if record is not None:
-            write_csv(record, run.record_columns())
+            write_csv(record, estimated.record_columns())
+        if plot is not None:
+            from server.plots import plot_estimation
+
+            plot_estimation(estimated, plot)
     result["trajectory"] = traj_echo
     result["config"] = config_echo
+    result["estimator"] = est_echo
 
     def text(r: dict) -> None:
         print(f"open-loop run: {_format(r['trajectory'])}")
         print(f"emulated rig: {_format(r['config'])}")
-        _print_table({k: v for k, v in r.items() if k not in ("trajectory", "config")})
+        print(f"estimator: {_format(r['estimator'])}")
+        _print_table({k: v for k, v in r.items()
+                      if k not in ("trajectory", "config", "estimator")})
         if record is not None:
             print(f"recorded {r['steps'] + 1} samples to {record}")
 

@@ -46,6 +46,7 @@ class EstimatedRun:
         truth = run.ee_true[1:]
         err = np.linalg.norm(est.ee - truth, axis=1)
         out = dict(run.metrics())
+        out["emulator_newton_nonconverged"] = out.get("newton_nonconverged", 0)
 
         def rms_mm(e):
             return 1e3 * float(np.sqrt(np.mean(np.sum((e - truth) ** 2, axis=1))))

@@ -1,0 +1,58 @@
+"""Report figures (matplotlib, no display): the paper's Fig. 4 and Fig. 5 analogues."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from server.evaluation import MIDDLE_GAUGE, EstimatedRun
+
+
+def plot_estimation(estimated: EstimatedRun, path: str | Path) -> Path:
+    """Curvature at the middle gauge (measured, estimated, true; whole run and the motion),
+    the estimated and true end-effector tracking error norm, and the paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    run, est = estimated.run, estimated.est
+    t = run.t
+    g = MIDDLE_GAUGE
+    k_est = np.concatenate([[np.nan], est.kappa[:, g]])
+    ee_est = np.concatenate([[run.ee_true[0]], est.ee])
+    err_true = 1e3 * np.linalg.norm(run.ee_true - run.ee_des, axis=1)
+    err_est = 1e3 * np.linalg.norm(ee_est - run.ee_des, axis=1)
+    fig, ax = plt.subplots(2, 2, figsize=(12, 8), constrained_layout=True)
+    a = ax[0, 0]
+    a.plot(t, run.kappa_meas[:, g], lw=0.5, color="0.6", label="measured")
+    a.plot(t, run.kappa_true[:, g], lw=1.0, color="k", label="true")
+    a.plot(t, k_est, lw=1.0, color="C3", label="estimated")
+    a.set(xlabel="t [s]", ylabel=r"$\kappa_2$ [1/m]", title="curvature, middle gauge (Fig. 4)")
+    a.legend(loc="best")
+    a = ax[0, 1]
+    tr = estimated.run.trajectory
+    sel = t <= max(tr.motion_start, 0.5)
+    a.plot(t[sel], run.kappa_meas[sel, g], lw=0.5, color="0.6", label="measured")
+    a.plot(t[sel], run.kappa_true[sel, g], lw=1.0, color="k", label="true")
+    a.plot(t[sel], k_est[sel], lw=1.0, color="C3", label="estimated")
+    a.set(xlabel="t [s]", ylabel=r"$\kappa_2$ [1/m]", ylim=(-0.008, 0.008),
+          title="starting phase: zero offset and outliers (Fig. 4a)")
+    a = ax[1, 0]
+    a.plot(t, err_true, color="k", label="true (emulator)")
+    a.plot(t, err_est, color="C3", ls="--", label="estimated")
+    est_err = 1e3 * np.linalg.norm(ee_est - run.ee_true, axis=1)
+    a.plot(t, 10 * est_err, color="C0", lw=0.8, label="10 x |estimated - true|")
+    a.set(xlabel="t [s]", ylabel="|e| [mm]", title="end-effector tracking error norm (Fig. 5a)")
+    a.legend(loc="best")
+    a = ax[1, 1]
+    a.plot(run.ee_des[:, 0], run.ee_des[:, 1], color="0.5", label="desired")
+    a.plot(run.ee_true[:, 0], run.ee_true[:, 1], color="k", label="true")
+    a.plot(ee_est[:, 0], ee_est[:, 1], color="C3", ls="--", label="estimated")
+    a.set(xlabel="x [m]", ylabel="y [m]", title="paths (Fig. 5b)", aspect="equal")
+    a.legend(loc="best")
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
