@@ -34,7 +34,7 @@ import numpy as np
 from ._jit import njit
 from .linalg import solve_linear_inplace
 from .model import (
-    close_constraints,
+    close_constraints_inplace,
     constraint_velocity_terms_into,
     ee_position_into,
     ee_position_jacobian_into,
@@ -42,7 +42,7 @@ from .model import (
     force_vector_into,
     input_matrix_into,
     mass_matrix_into,
-    tangent_basis,
+    tangent_basis_into,
 )
 from .modes import MAX_MODES, MODE_FAMILIES
 from .params import ParameterError
@@ -222,6 +222,13 @@ class UkfWork(NamedTuple):
     Gvq: np.ndarray  # (2, f)
     d: np.ndarray  # (n_gauges,) quasi-static curvature of the left-out modes
     qdd: np.ndarray  # (f,) q'' at the expansion point
+    Ct: np.ndarray  # (f, 2) C^T (QR work)
+    Qf: np.ndarray  # (f, f) [Q_c J_c] of the step's expansion point
+    Rc: np.ndarray  # (2, 2) R_c
+    vf: np.ndarray  # (f,)
+    Gz: np.ndarray  # (4, 2m) end-effector [p; v] sensitivity to z
+    Gs: np.ndarray  # (4, 2) ... to one drive's [s, s']
+    r2: np.ndarray  # (2,)
 
 
 @njit
@@ -237,7 +244,9 @@ def make_work(f, nb, ng):
                    np.zeros((N, N)), np.zeros((ns, nb)), np.zeros(nb), np.zeros((nb, nb)),
                    np.zeros((N, nb)), np.zeros((N, N)), np.zeros((N, N)), np.zeros((nb, nb)),
                    np.zeros((N, nb)), np.zeros(nb), np.zeros(nb), np.zeros((2, f)),
-                   np.zeros((2, f)), np.zeros(ng), np.zeros(f))
+                   np.zeros((2, f)), np.zeros(ng), np.zeros(f), np.zeros((f, 2)),
+                   np.zeros((f, f)), np.zeros((2, 2)), np.zeros(f), np.zeros((4, 2 * m)),
+                   np.zeros((4, 2)), np.zeros(2))
 
 
 @njit
@@ -468,7 +477,10 @@ def dae_ukf_step(x, P, b, J_prev, sdd_prev, s_k, sd_k, y, c, t, w):
     N = 2 * m + nb
     ns = 2 * N + 1
     q = x[:f]
-    Qc, Jc, Rc = tangent_basis(q, c)
+    tangent_basis_into(q, c, w.Ct, w.Qf, w.Rc, w.vf)
+    Qc = w.Qf[:, :2]
+    Jc = w.Qf[:, 2:]
+    Rc = w.Rc
     transport_covariance(P, Jc, J_prev, m, w)
     for i in range(f):
         for j in range(m):
@@ -609,11 +621,11 @@ def dae_ukf_step(x, P, b, J_prev, sdd_prev, s_k, sd_k, y, c, t, w):
             d += Jc[i, j] * w_zm[m + j]
         w_qi[i] = x[i] + a
         w_qdi[i] = x[f + i] + d
-    q2, qd2, it, rp, rv, ok = close_constraints(w_qi, w_qdi, s_k, sd_k, Qc, Rc, c,
-                                                t.newton_iterations, t.newton_tolerance)
+    it, rp, rv, ok = close_constraints_inplace(w_qi, w_qdi, s_k, sd_k, Qc, Rc, c,
+                                               t.newton_iterations, t.newton_tolerance, w.r2)
     for i in range(f):
-        x[i] = q2[i]
-        x[f + i] = qd2[i]
+        x[i] = w_qi[i]
+        x[f + i] = w_qdi[i]
     return rp, rv, it, ok, nis, n_acc, n_gated, n_missing, repairs
 
 
@@ -633,14 +645,15 @@ def ee_estimate_into(x, P, s, sd, Ps, c, Jc_q, w, out_p, out_v, cov):
     ee_position_into(q, s, c, out_p)
     ee_velocity_into(q, qd, s, sd, c, out_v)
     Gq, Gvq = ee_position_jacobian_into(q, qd, c, w_Gq, w_Gvq)
-    Qc, _, Rc = tangent_basis(q, c)
+    Qc = w.Qf[:, :2]  # basis of the step's expansion point, the one P lives in
+    Rc = w.Rc
     # closure sensitivity to the drives: dq = D_s ds with D_s = -Q_c R_c^{-T} c_s
     # c_s = [[1, -1], [0, 0]] -> R^{-T} c_s columns: R^{-T} e_x and -R^{-T} e_x
     v0 = 1.0 / Rc[0, 0]
     v1 = -Rc[0, 1] * v0 / Rc[1, 1]
     # G for the state: rows [p; v] (4), columns z = [xi (m), xi' (m)]
     cov[:, :] = 0.0
-    Gz = np.zeros((4, 2 * m))
+    Gz = w.Gz
     for r in range(2):
         for j in range(m):
             a = 0.0
@@ -661,7 +674,8 @@ def ee_estimate_into(x, P, s, sd, Ps, c, Jc_q, w, out_p, out_v, cov):
     # drives: per drive d, columns [s_d, s'_d]
     for d in range(2):
         sign = 1.0 if d == 0 else -1.0
-        Gs = np.zeros((4, 2))
+        Gs = w.Gs
+        Gs[:, :] = 0.0
         dps0 = 0.0
         dps1 = 0.0
         dvs0 = 0.0

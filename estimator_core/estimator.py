@@ -21,7 +21,7 @@ from .actuator_filter import (
 )
 from .dae_ukf import DaeUkfParameters, dae_ukf_step, ee_estimate_into, make_tuning, make_work
 from .kinematics import rigid_angles
-from .model import close_constraints, curvature_into, tangent_basis
+from .model import close_constraints, curvature_into, tangent_basis, tangent_basis_into
 from .modes import ModalBasis, modal_basis
 from .params import ParameterError, RigParameters
 
@@ -185,6 +185,12 @@ class Estimator:
         self.sdd_prev = np.zeros(2)
         self.counts[:] = 0
         self._initialised = True
+        w = self._w
+        tangent_basis_into(q, self.c, w.Ct, w.Qf, w.Rc, w.vf)
+        ee, ev, cov = np.empty(2), np.empty(2), np.empty((4, 4))
+        ee_estimate_into(self.x, self.P, s0, np.zeros(2), self.Pa[:, :2, :2], self.c, self.J, w,
+                         ee, ev, cov)
+        self.initial_ee, self.initial_ee_vel, self.initial_ee_cov = ee, ev, cov
 
     def _check(self, s_meas, kappa_meas):
         if not self._initialised:

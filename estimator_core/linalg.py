@@ -58,34 +58,45 @@ def householder_qr(A):
     Used on C^T for eq. (4): Q = [Q_c J_c].
     """
     m, k = A.shape
-    R = A.copy()
-    Q = np.eye(m)
-    v = np.empty(m)
+    Q = np.empty((m, m))
+    R = np.empty((k, k))
+    householder_qr_into(A.copy(), Q, R, np.empty(m))
+    return Q, R
+
+
+@njit
+def householder_qr_into(W, Q, R, v):
+    """:func:`householder_qr` without allocation: W (m x k) is overwritten (work), results in
+    Q (m x m) and R (k x k), v (m,) is scratch."""
+    m, k = W.shape
+    for i in range(m):
+        for j in range(m):
+            Q[i, j] = 1.0 if i == j else 0.0
     for j in range(k):
         normx = 0.0
         for i in range(j, m):
-            normx += R[i, j] * R[i, j]
+            normx += W[i, j] * W[i, j]
         normx = np.sqrt(normx)
         if normx == 0.0:
             continue
-        alpha = -normx if R[j, j] >= 0.0 else normx
-        vn2 = 0.0
+        alpha = -normx if W[j, j] >= 0.0 else normx
         for i in range(m):
             v[i] = 0.0
         for i in range(j, m):
-            v[i] = R[i, j]
+            v[i] = W[i, j]
         v[j] -= alpha
+        vn2 = 0.0
         for i in range(j, m):
             vn2 += v[i] * v[i]
         if vn2 == 0.0:
             continue
-        for c in range(k):
+        for col in range(k):
             s = 0.0
             for i in range(j, m):
-                s += v[i] * R[i, c]
+                s += v[i] * W[i, col]
             s *= 2.0 / vn2
             for i in range(j, m):
-                R[i, c] -= s * v[i]
+                W[i, col] -= s * v[i]
         for r in range(m):
             s = 0.0
             for i in range(j, m):
@@ -93,11 +104,9 @@ def householder_qr(A):
             s *= 2.0 / vn2
             for i in range(j, m):
                 Q[r, i] -= s * v[i]
-    Rk = np.zeros((k, k))
     for i in range(k):
-        for c in range(i, k):
-            Rk[i, c] = R[i, c]
-    return Q, Rk
+        for col in range(k):
+            R[i, col] = W[i, col] if col >= i else 0.0
 
 
 @njit

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from ._jit import njit
-from .linalg import householder_qr, solve_linear, solve_upper_transposed
+from .linalg import householder_qr_into, solve_linear
 
 
 @njit
@@ -422,9 +422,30 @@ def accelerations_prescribed(q, qd, sdd, c):
 @njit
 def tangent_basis(q, c):
     """QR of C^T, eq. (4): returns Q_c (f x 2), J_c (f x f-2), R_c (2 x 2)."""
-    C = constraint_jacobian(q, c)
-    Q, R = householder_qr(C.T.copy())
+    f = q.shape[0]
+    Q = np.empty((f, f))
+    R = np.empty((2, 2))
+    tangent_basis_into(q, c, np.empty((f, 2)), Q, R, np.empty(f))
     return Q[:, :2].copy(), Q[:, 2:].copy(), R
+
+
+@njit
+def tangent_basis_into(q, c, Ct, Q, R, v):
+    """(4) without allocation: Q (f x f) = [Q_c J_c], R (2 x 2) = R_c; Ct (f x 2), v (f,)
+    are scratch."""
+    n = c.phi_J.shape[0]
+    phi_J = c.phi_J
+    sa = np.sin(q[0])
+    ca = np.cos(q[0])
+    wJ = _qe_dot(phi_J, q)
+    Ct[0, 0] = -c.l_J * sa - wJ * ca
+    Ct[0, 1] = c.l_J * ca - wJ * sa
+    Ct[1, 0] = c.l_2 * np.sin(q[1])
+    Ct[1, 1] = -c.l_2 * np.cos(q[1])
+    for i in range(n):
+        Ct[2 + i, 0] = -sa * phi_J[i]
+        Ct[2 + i, 1] = ca * phi_J[i]
+    householder_qr_into(Ct, Q, R, v)
 
 
 @njit
@@ -436,21 +457,41 @@ def close_constraints(q, qd, s, sd, Qc, Rc, c, max_iter, tol):
     """
     q = q.copy()
     qd = qd.copy()
+    it, res_p, res_v, ok = close_constraints_inplace(q, qd, s, sd, Qc, Rc, c, max_iter, tol,
+                                                     np.empty(2))
+    return q, qd, it, res_p, res_v, ok
+
+
+@njit
+def close_constraints_inplace(q, qd, s, sd, Qc, Rc, c, max_iter, tol, r):
+    """(12)-(13) on q, q' in place; r (2,) is scratch. Returns (iterations, position residual,
+    velocity residual, converged)."""
     f = q.shape[0]
     it = 0
-    rp = constraints(q, s, c)
-    rv = constraint_velocity_residual(q, qd, sd, c)
-    res_p = max(abs(rp[0]), abs(rp[1]))
-    res_v = max(abs(rv[0]), abs(rv[1]))
+    constraints_into(q, s, c, r)
+    rp0 = r[0]
+    rp1 = r[1]
+    constraint_velocity_residual_into(q, qd, sd, c, r)
+    rv0 = r[0]
+    rv1 = r[1]
+    res_p = max(abs(rp0), abs(rp1))
+    res_v = max(abs(rv0), abs(rv1))
     while it < max_iter and (res_p > tol or res_v > tol):
-        eta = solve_upper_transposed(Rc, rp)
-        eta_d = solve_upper_transposed(Rc, rv)
+        # eta = R^{-T} c, eta' = R^{-T} c-dot (forward substitution, R upper triangular)
+        e0 = rp0 / Rc[0, 0]
+        e1 = (rp1 - Rc[0, 1] * e0) / Rc[1, 1]
+        d0 = rv0 / Rc[0, 0]
+        d1 = (rv1 - Rc[0, 1] * d0) / Rc[1, 1]
         for i in range(f):
-            q[i] -= Qc[i, 0] * eta[0] + Qc[i, 1] * eta[1]
-            qd[i] -= Qc[i, 0] * eta_d[0] + Qc[i, 1] * eta_d[1]
+            q[i] -= Qc[i, 0] * e0 + Qc[i, 1] * e1
+            qd[i] -= Qc[i, 0] * d0 + Qc[i, 1] * d1
         it += 1
-        rp = constraints(q, s, c)
-        rv = constraint_velocity_residual(q, qd, sd, c)
-        res_p = max(abs(rp[0]), abs(rp[1]))
-        res_v = max(abs(rv[0]), abs(rv[1]))
-    return q, qd, it, res_p, res_v, (res_p <= tol and res_v <= tol)
+        constraints_into(q, s, c, r)
+        rp0 = r[0]
+        rp1 = r[1]
+        constraint_velocity_residual_into(q, qd, sd, c, r)
+        rv0 = r[0]
+        rv1 = r[1]
+        res_p = max(abs(rp0), abs(rp1))
+        res_v = max(abs(rv0), abs(rv1))
+    return it, res_p, res_v, (res_p <= tol and res_v <= tol)

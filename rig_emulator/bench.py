@@ -6,22 +6,35 @@ default line and cycled (the emulator is put back at rest when the feedforward r
 figure is the median over batches of the wall time per sample (``time.perf_counter``), with the
 10th and 90th percentiles beside it.
 
+The estimator is timed the same way on the recorded measurements (encoder positions and gauge
+curvatures) of one open-loop run of the default line (default emulator, seed 0):
+``Estimator.run`` on 40-sample batches, cycled (the estimator is reset at the run's first sample
+when the measurements run out).  The filterpy build of the same algorithm
+(:mod:`estimator_core.filterpy_reference`) is timed per ``FilterpyEstimator.step`` call over the
+whole line, in the same part as the n_e = 1 estimator, so that ``speedup_vs_filterpy`` is the
+ratio of two medians measured in one run; that part also reports the largest end-effector
+difference between the two over the whole line.
+
 ``run_benchmarks`` assembles the ``flexrig bench`` dictionary from named parts
 (:data:`BENCH_PARTS`); later components add their own parts there.
 """
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 
 import numpy as np
 
+from estimator_core.dae_ukf import DaeUkfParameters
+from estimator_core.estimator import Estimator, EstimatorParameters
+from estimator_core.filterpy_reference import FilterpyEstimator
 from estimator_core.params import RigParameters
 from estimator_core.trajectories import default_line, feedforward
 
 from .emulator import EmulatorConfig, RigEmulator
-from .openloop import feedforward_commands
+from .openloop import OpenLoopRun, feedforward_commands, simulate_open_loop
 
 DEFAULT_BATCHES = 500
 DEFAULT_BATCH = 40
@@ -95,9 +108,132 @@ def emulator_part(n_modes: int) -> Callable[[int], dict]:
     return part
 
 
+@functools.lru_cache(maxsize=1)
+def default_line_run() -> OpenLoopRun:
+    """The recorded measurements the estimator benchmarks run on (default emulator, seed 0)."""
+    return simulate_open_loop(default_line(), EmulatorConfig(), np.random.default_rng(0))
+
+
+def estimator_parameters(n_modes: int) -> EstimatorParameters:
+    """Default estimator with n_modes modes (defaults of the family, gauges and integrator)."""
+    return EstimatorParameters(dae=DaeUkfParameters(n_modes=n_modes))
+
+
+def _percentiles(per_step: np.ndarray) -> tuple[float, float, float]:
+    p10, median, p90 = np.percentile(per_step, [10.0, 50.0, 90.0])
+    return float(p10), float(median), float(p90)
+
+
+def bench_estimator(n_modes: int, batches: int = DEFAULT_BATCHES, batch: int = DEFAULT_BATCH,
+                    warmup: int = DEFAULT_WARMUP) -> dict:
+    """Median (p10, p90) wall time per sample [µs] of ``Estimator.run`` on batches of
+    ``batch`` recorded default-line samples, over ``batches`` timed batches after ``warmup``
+    untimed ones (cycled: reset at the first sample when the measurements run out)."""
+    batches = _check_count("batches", batches, 1)
+    batch = _check_count("batch", batch, 1)
+    warmup = _check_count("warmup", warmup, 1)
+    run = default_line_run()
+    S, K = run.s_meas, run.kappa_meas
+    if S.shape[0] - 1 < batch:
+        raise ValueError(f"batch must be at most {S.shape[0] - 1} samples, got {batch}")
+    est = Estimator(run.config.rig, estimator_parameters(n_modes))
+    est.reset(S[0])
+    pos = 1
+
+    def next_batch() -> tuple[np.ndarray, np.ndarray]:
+        nonlocal pos
+        if pos + batch > S.shape[0]:
+            est.reset(S[0])
+            pos = 1
+        chunk = (S[pos:pos + batch], K[pos:pos + batch])
+        pos += batch
+        return chunk
+
+    for _ in range(warmup):
+        est.run(*next_batch())
+    per_step = np.empty(batches)
+    for i in range(batches):
+        s_chunk, k_chunk = next_batch()
+        t0 = time.perf_counter()
+        est.run(s_chunk, k_chunk)
+        per_step[i] = (time.perf_counter() - t0) / batch * 1e6
+    p10, median, p90 = _percentiles(per_step)
+    return {
+        "n_modes": int(n_modes),
+        "us_per_step": median,
+        "us_per_step_p10": p10,
+        "us_per_step_p90": p90,
+        "batches": batches,
+        "batch_samples": batch,
+        "steps": batches * batch,
+    }
+
+
+def bench_filterpy_reference(n_modes: int = 1, samples: int | None = None) -> dict:
+    """``FilterpyEstimator.step`` on the recorded default line: median (p10, p90) wall time per
+    call [µs] over ``samples`` samples (None: the whole line), and the largest end-effector
+    difference [m] to ``Estimator.run`` over the same samples."""
+    run = default_line_run()
+    S, K = run.s_meas, run.kappa_meas
+    n = S.shape[0] - 1 if samples is None else _check_count("samples", samples, 1)
+    n = min(n, S.shape[0] - 1)
+    params = estimator_parameters(n_modes)
+    est = Estimator(run.config.rig, params)
+    est.reset(S[0])
+    ee_est = est.run(S[1:n + 1], K[1:n + 1]).ee
+    ref = FilterpyEstimator(run.config.rig, params, basis=est.basis)
+    ref.reset(S[0])
+    ee_ref = np.empty((n, 2))
+    per_step = np.empty(n)
+    for k in range(n):
+        t0 = time.perf_counter()
+        ee_ref[k] = ref.step(S[k + 1], K[k + 1])
+        per_step[k] = (time.perf_counter() - t0) * 1e6
+    p10, median, p90 = _percentiles(per_step)
+    return {
+        "n_modes": int(n_modes),
+        "us_per_step": median,
+        "us_per_step_p10": p10,
+        "us_per_step_p90": p90,
+        "steps": n,
+        "max_ee_difference_m": float(np.max(np.linalg.norm(ee_ref - ee_est, axis=1))),
+    }
+
+
+def estimator_part(n_modes: int, with_filterpy: bool = False) -> Callable[[int], dict]:
+    """A bench part: ``estimator[<n>]_us_per_step`` (median over ``repeats`` batches) and its
+    p10/p90 (no number for n_e = 1). With ``with_filterpy`` the filterpy reference is timed in
+    the same part over the whole default line: ``filterpy_reference_us_per_step`` (+ p10/p90),
+    ``speedup_vs_filterpy`` (ratio of the two medians) and ``filterpy_max_ee_difference_m``."""
+
+    def part(repeats: int) -> dict:
+        r = bench_estimator(n_modes, batches=repeats)
+        prefix = "estimator" if n_modes == 1 else f"estimator{n_modes}"
+        out = {
+            f"{prefix}_us_per_step": r["us_per_step"],
+            f"{prefix}_us_per_step_p10": r["us_per_step_p10"],
+            f"{prefix}_us_per_step_p90": r["us_per_step_p90"],
+        }
+        if with_filterpy:
+            fp = bench_filterpy_reference(n_modes)
+            out.update({
+                "filterpy_reference_us_per_step": fp["us_per_step"],
+                "filterpy_reference_us_per_step_p10": fp["us_per_step_p10"],
+                "filterpy_reference_us_per_step_p90": fp["us_per_step_p90"],
+                "filterpy_reference_steps": fp["steps"],
+                "speedup_vs_filterpy": fp["us_per_step"] / r["us_per_step"],
+                "filterpy_max_ee_difference_m": fp["max_ee_difference_m"],
+            })
+        return out
+
+    return part
+
+
 BENCH_PARTS: dict[str, Callable[[int], dict]] = {
     "emulator1": emulator_part(1),
     "emulator6": emulator_part(6),
+    "estimator1": estimator_part(1, with_filterpy=True),
+    "estimator6": estimator_part(6),
 }
 
 

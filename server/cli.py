@@ -274,10 +274,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_json(p)
     p.set_defaults(func=_cmd_compare_models, _parser=p)
 
-    p = sub.add_parser("bench", help="time the emulator per sample at n_e = 1 and 6",
-                       description="Median wall time per sample of the emulated rig at n_e = 1 "
-                                   "and 6, on batches of 40 samples of the default line's "
-                                   "feedforward.")
+    p = sub.add_parser("bench", help="time the emulator and the estimator per sample",
+                       description="Median wall time per sample of the emulated rig (n_e = 1 "
+                                   "and 6) and of the estimator (n_e = 1 and 6) on batches of "
+                                   "40 samples of the default line, and of the filterpy "
+                                   "reference build of the same estimator in the same run.")
     _add_value(p, "--repeats", type=_repeats, default=None, metavar="N",
                help="timed batches per measurement, integer >= 1 (default 500)")
     _add_json(p)
@@ -550,7 +551,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         result = run_benchmarks(repeats)
 
     def text(r: dict) -> None:
-        print("emulator timing per sample [µs] (median over batches, p10/p90)")
+        print("timing per sample [µs] (median over batches, p10/p90), filterpy ratio")
         _print_table(r)
 
     _emit(args, result, text)

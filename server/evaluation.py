@@ -40,6 +40,8 @@ class EstimatedRun:
     counters: dict
     kappa_true_mode1: np.ndarray  # (N+1, n_gauges) first-mode part of the true curvature
     kappa_est_mode1: np.ndarray  # (N, n_gauges) C_kappa q_e of the estimate (no residual modes)
+    initial_ee: np.ndarray  # (2,) estimate at the reset (sample 0)
+    initial_cov: np.ndarray  # (4, 4)
 
     def metrics(self) -> dict:
         run, est = self.run, self.est
@@ -80,7 +82,7 @@ class EstimatedRun:
         e = (est.ee - truth)[sel]
         cov = est.ee_cov[sel][:, :2, :2]
         nees = np.einsum("ni,ni->n", e, np.linalg.solve(cov, e[:, :, None])[:, :, 0])
-        out["nees_mean"] = float(np.mean(nees))
+        out["nees_mean"] = float(np.mean(nees)) if nees.size else None  # window not in the run
         out["nees_dim"] = 2
         nis = est.nis[np.isfinite(est.nis)]
         out["nis_mean"] = float(np.mean(nis)) if nis.size else None
@@ -110,8 +112,8 @@ class EstimatedRun:
             cols[f"kappa{g + 1}_est"] = col(est.kappa[:, g], 0.0)
         cols["s1_est"] = col(est.drives[:, 0, 0], self.run.s_meas[0, 0])
         cols["s2_est"] = col(est.drives[:, 1, 0], self.run.s_meas[0, 1])
-        cols["ee_x_est_std"] = col(np.sqrt(est.ee_cov[:, 0, 0]), np.nan)
-        cols["ee_y_est_std"] = col(np.sqrt(est.ee_cov[:, 1, 1]), np.nan)
+        cols["ee_x_est_std"] = col(np.sqrt(est.ee_cov[:, 0, 0]), np.sqrt(self.initial_cov[0, 0]))
+        cols["ee_y_est_std"] = col(np.sqrt(est.ee_cov[:, 1, 1]), np.sqrt(self.initial_cov[1, 1]))
         cols["nis"] = col(est.nis, np.nan)
         if self.gaugefree is not None:
             cols["ee_x_gaugefree"] = col(self.gaugefree.ee[:, 0], first[0])
@@ -120,7 +122,7 @@ class EstimatedRun:
 
     @property
     def initial_estimate(self) -> np.ndarray:
-        return self.run.ee_true[0] if self.rigid_ee is None else self.rigid_ee[0]
+        return self.initial_ee
 
 
 def static_inversion(basis, s_meas: np.ndarray, kappa_meas: np.ndarray,
@@ -150,6 +152,7 @@ def estimate_run(run: OpenLoopRun, params: EstimatorParameters,
     rig = run.config.rig
     est = Estimator(rig, params)
     est.reset(run.s_meas[0])
+    est_initial = (est.initial_ee.copy(), est.initial_ee_cov.copy())
     t0 = time.perf_counter()
     batch = est.run(run.s_meas[1:], run.kappa_meas[1:])
     wall = time.perf_counter() - t0
@@ -169,7 +172,8 @@ def estimate_run(run: OpenLoopRun, params: EstimatorParameters,
     k_est_1 = batch.q[:, 2:] @ est.c.C_kappa.T
     return EstimatedRun(run=run, params=params, est=batch, gaugefree=gf, static_ee=st,
                         rigid_ee=rg, estimator_wall_s=wall, counters=counters,
-                        kappa_true_mode1=k_true_1, kappa_est_mode1=k_est_1)
+                        kappa_true_mode1=k_true_1, kappa_est_mode1=k_est_1,
+                        initial_ee=est_initial[0], initial_cov=est_initial[1])
 
 
 def simulate_with_estimator(trajectory: Trajectory, config: EmulatorConfig,

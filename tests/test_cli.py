@@ -104,7 +104,9 @@ def test_simulate_record_writes_one_row_per_sample(capsys, tmp_path):
     t = data[:, header.index("t")]
     np.testing.assert_allclose(np.diff(t), 0.25e-3, rtol=1e-9)
     assert t[-1] == pytest.approx(r["duration_s"])
-    assert np.isfinite(data).all()
+    # every column is finite; only the NIS is undefined (NaN) where no gauge was accepted
+    finite = [i for i, name in enumerate(header) if name != "nis"]
+    assert np.isfinite(data[:, finite]).all()
     # default sensors: the measured curvature is the true one plus noise/offset
     k_true = data[:, header.index("kappa2_true")]
     k_meas = data[:, header.index("kappa2_meas")]
@@ -253,7 +255,7 @@ def test_json_stdout_not_polluted_by_library_output(capfd, monkeypatch):
     """Whatever is printed while computing (Python or C level) goes to stderr under --json."""
     import os
 
-    import rig_emulator.openloop as openloop
+    import server.evaluation as openloop  # the simulate command's own reference
 
     original = openloop.simulate_open_loop
 
