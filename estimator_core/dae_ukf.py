@@ -32,7 +32,6 @@ from typing import NamedTuple
 import numpy as np
 
 from ._jit import njit
-from .linalg import solve_linear_inplace
 from .model import (
     close_constraints_inplace,
     constraint_velocity_terms_into,
@@ -49,6 +48,7 @@ from .params import ParameterError
 from .ukf import merwe_weights, sigma_points_into, unscented_cov_into, unscented_mean_into
 
 INTEGRATORS = ("euler", "rk4")
+_ONE = np.ones(1, dtype=np.int64)
 EULER = 0
 RK4 = 1
 
@@ -229,6 +229,17 @@ class UkfWork(NamedTuple):
     Gz: np.ndarray  # (4, 2m) end-effector [p; v] sensitivity to z
     Gs: np.ndarray  # (4, 2) ... to one drive's [s, s']
     r2: np.ndarray  # (2,)
+    Ainv: np.ndarray  # (m, m) (J^T M(q_hat) J)^{-1} of the step
+    u_sm: np.ndarray  # (m,) Ainv J[0, :] (Sherman-Morrison vector)
+    ref: np.ndarray  # (2,) [M[0,0] at q_hat, J[0,:] . u_sm]
+    K1: np.ndarray  # (ns, 2m) RK4 stages of all sigma points
+    K2: np.ndarray
+    K3: np.ndarray
+    K4: np.ndarray
+    Zt: np.ndarray  # (ns, 2m)
+    Z0: np.ndarray  # (1, 2m) zero row (expansion point)
+    O1: np.ndarray  # (1, 2m)
+    active: np.ndarray  # (ns,) int64: 1 where a sigma point moves z
 
 
 @njit
@@ -246,76 +257,144 @@ def make_work(f, nb, ng):
                    np.zeros((N, nb)), np.zeros(nb), np.zeros(nb), np.zeros((2, f)),
                    np.zeros((2, f)), np.zeros(ng), np.zeros(f), np.zeros((f, 2)),
                    np.zeros((f, f)), np.zeros((2, 2)), np.zeros(f), np.zeros((4, 2 * m)),
-                   np.zeros((4, 2)), np.zeros(2))
+                   np.zeros((4, 2)), np.zeros(2), np.zeros((m, m)), np.zeros(m), np.zeros(2),
+                   np.zeros((ns, 2 * m)), np.zeros((ns, 2 * m)), np.zeros((ns, 2 * m)),
+                   np.zeros((ns, 2 * m)), np.zeros((ns, 2 * m)), np.zeros((1, 2 * m)),
+                   np.zeros((1, 2 * m)), np.zeros(ns, dtype=np.int64))
 
 
 @njit
-def minimal_rhs(z, xhat, Jc, Qc, Rc, sdd, c, w, out):
-    """z' of the minimal-coordinate equations (6) at x = x_hat + J~ z (eq. (8)) into out."""
-    w_A = w.A
-    w_B = w.B
-    w_M = w.M
-    w_MJ = w.MJ
-    w_bm = w.bm
-    w_fv = w.fv
-    w_g = w.g
-    w_qdi = w.qdi
-    w_qi = w.qi
-    w_rhs = w.rhs
-    w_wq = w.wq
+def prepare_projection(xhat, Jc, c, w):
+    """Once per step: (J^T M J)^{-1} at the expansion point. Only M[0, 0] of M(q) depends on q
+    (through q_e^T M_ww q_e), so at any sigma point J^T M J differs from it by the rank-one
+    term (M00 - M00_hat) j0 j0^T, j0 = J[0, :], which Sherman-Morrison handles in O(m^2)."""
     f = Jc.shape[0]
     m = Jc.shape[1]
-    for i in range(f):
-        a = xhat[i]
-        b = xhat[f + i]
-        for j in range(m):
-            a += Jc[i, j] * z[j]
-            b += Jc[i, j] * z[m + j]
-        w_qi[i] = a
-        w_qdi[i] = b
-    q = w_qi
-    qd = w_qdi
-    M = mass_matrix_into(q, c, w_M)
-    B = input_matrix_into(q, c, w_B)
-    fv = force_vector_into(q, qd, c, w_fv)
-    g = constraint_velocity_terms_into(q, qd, c, w_g)
-    g[0] += sdd[0] - sdd[1]  # c'' of (5b)
-    # v = R^{-T} c'', w = Q v
-    v0 = g[0] / Rc[0, 0]
-    v1 = (g[1] - Rc[0, 1] * v0) / Rc[1, 1]
-    for i in range(f):
-        w_wq[i] = Qc[i, 0] * v0 + Qc[i, 1] * v1
-    for i in range(f):
-        acc = fv[i] + B[i, 0] * sdd[0] + B[i, 1] * sdd[1]
-        for j in range(f):
-            acc += M[i, j] * w_wq[j]
-        w_rhs[i] = acc
-    # (J^T M J) xi'' = J^T rhs
+    M = mass_matrix_into(xhat[:f], c, w.M)
+    MJ = w.MJ
+    A = w.A
+    Ainv = w.Ainv
     for i in range(f):
         for j in range(m):
             acc = 0.0
             for k in range(f):
                 acc += M[i, k] * Jc[k, j]
-            w_MJ[i, j] = acc
+            MJ[i, j] = acc
     for a in range(m):
-        acc = 0.0
-        for i in range(f):
-            acc += Jc[i, a] * w_rhs[i]
-        w_bm[a] = acc
         for b in range(m):
             acc = 0.0
             for i in range(f):
-                acc += Jc[i, a] * w_MJ[i, b]
-            w_A[a, b] = acc
-    solve_linear_inplace(w_A, w_bm)
-    # xi' of (6a): J^T q' (J^T Q = 0)
+                acc += Jc[i, a] * MJ[i, b]
+            A[a, b] = acc
+    # Gauss-Jordan inverse of the SPD m x m matrix (pivoting for safety)
+    for i in range(m):
+        for j in range(m):
+            Ainv[i, j] = 1.0 if i == j else 0.0
+    for col in range(m):
+        p = col
+        best = abs(A[col, col])
+        for r in range(col + 1, m):
+            if abs(A[r, col]) > best:
+                best = abs(A[r, col])
+                p = r
+        if p != col:
+            for j in range(m):
+                tmp = A[col, j]
+                A[col, j] = A[p, j]
+                A[p, j] = tmp
+                tmp = Ainv[col, j]
+                Ainv[col, j] = Ainv[p, j]
+                Ainv[p, j] = tmp
+        piv = A[col, col]
+        for j in range(m):
+            A[col, j] /= piv
+            Ainv[col, j] /= piv
+        for r in range(m):
+            if r != col:
+                fac = A[r, col]
+                if fac != 0.0:
+                    for j in range(m):
+                        A[r, j] -= fac * A[col, j]
+                        Ainv[r, j] -= fac * Ainv[col, j]
+    u = w.u_sm
+    su = 0.0
     for a in range(m):
         acc = 0.0
+        for b in range(m):
+            acc += Ainv[a, b] * Jc[0, b]
+        u[a] = acc
+        su += Jc[0, a] * acc
+    w.ref[0] = M[0, 0]
+    w.ref[1] = su
+
+
+@njit
+def minimal_rhs_rows(Z, active, xhat, Jc, Qc, Rc, sdd, c, w, OUT):
+    """z' of the minimal-coordinate equations (6) at x = x_hat + J~ Z[r] (eq. (8)) for every
+    row r with active[r] != 0, into OUT[r]. Needs :func:`prepare_projection` for this step.
+    The last row evaluated leaves M, B, f and Q R^{-T} c'' in w."""
+    f = Jc.shape[0]
+    m = Jc.shape[1]
+    qi = w.qi
+    qdi = w.qdi
+    wq = w.wq
+    rhs = w.rhs
+    bm = w.bm
+    Ainv = w.Ainv
+    u = w.u_sm
+    M00_ref = w.ref[0]
+    su = w.ref[1]
+    M = w.M
+    B = w.B
+    fv = w.fv
+    g = w.g
+    for r in range(Z.shape[0]):
+        if active[r] == 0:
+            continue
         for i in range(f):
-            acc += Jc[i, a] * qd[i]
-        out[a] = acc
-        out[m + a] = w_bm[a]
-    return out
+            a = xhat[i]
+            b = xhat[f + i]
+            for j in range(m):
+                a += Jc[i, j] * Z[r, j]
+                b += Jc[i, j] * Z[r, m + j]
+            qi[i] = a
+            qdi[i] = b
+        mass_matrix_into(qi, c, M)
+        input_matrix_into(qi, c, B)
+        force_vector_into(qi, qdi, c, fv)
+        constraint_velocity_terms_into(qi, qdi, c, g)
+        g0 = g[0] + sdd[0] - sdd[1]  # c'' of (5b)
+        v0 = g0 / Rc[0, 0]
+        v1 = (g[1] - Rc[0, 1] * v0) / Rc[1, 1]
+        for i in range(f):
+            wq[i] = Qc[i, 0] * v0 + Qc[i, 1] * v1
+        for i in range(f):
+            acc = fv[i] + B[i, 0] * sdd[0] + B[i, 1] * sdd[1]
+            for j in range(f):
+                acc += M[i, j] * wq[j]
+            rhs[i] = acc
+        for a in range(m):
+            acc = 0.0
+            for i in range(f):
+                acc += Jc[i, a] * rhs[i]
+            bm[a] = acc
+        # xi'' = (J^T M J)^{-1} J^T rhs by Sherman-Morrison about the expansion point
+        delta = M[0, 0] - M00_ref
+        j0y = 0.0
+        for a in range(m):
+            acc = 0.0
+            for b in range(m):
+                acc += Ainv[a, b] * bm[b]
+            OUT[r, m + a] = acc
+            j0y += Jc[0, a] * acc
+        fac = delta * j0y / (1.0 + delta * su)
+        for a in range(m):
+            OUT[r, m + a] -= fac * u[a]
+            acc = 0.0
+            for i in range(f):
+                acc += Jc[i, a] * qdi[i]
+            OUT[r, a] = acc  # xi' of (6a): J^T q' (J^T Q = 0)
+    return OUT
 
 
 @njit
@@ -331,7 +410,6 @@ def residual_mode_curvature(x, Jc, Qc, Rc, sdd, c, w, use):
     w_qdd = w.qdd
     w_wq = w.wq
     w_zdot = w.zdot
-    w_zt = w.zt
     ng = w_d.shape[0]
     if not use:
         for g in range(ng):
@@ -339,9 +417,10 @@ def residual_mode_curvature(x, Jc, Qc, Rc, sdd, c, w, use):
         return w_d
     f = Jc.shape[0]
     m = Jc.shape[1]
+    w.Z0[0, :] = 0.0
+    minimal_rhs_rows(w.Z0, _ONE, x, Jc, Qc, Rc, sdd, c, w, w.O1)
     for i in range(2 * m):
-        w_zt[i] = 0.0
-    minimal_rhs(w_zt, x, Jc, Qc, Rc, sdd, c, w, w_zdot)
+        w_zdot[i] = w.O1[0, i]
     # q'' = J xi'' - Q R^{-T} c''  (w_wq holds Q R^{-T} c'' at the expansion point)
     for i in range(f):
         acc = -w_wq[i]
@@ -368,31 +447,39 @@ def residual_mode_curvature(x, Jc, Qc, Rc, sdd, c, w, use):
 
 
 @njit
-def _propagate(z, xhat, Jc, Qc, Rc, sdd, c, w, T, integrator):
-    """Advance the local coordinates z (2m,) in place over one sample."""
-    w_k1 = w.k1
-    w_k2 = w.k2
-    w_k3 = w.k3
-    w_k4 = w.k4
-    w_zt = w.zt
-    n2 = z.shape[0]
+def propagate_sigma_points(Xf, active, xhat, Jc, Qc, Rc, sdd, c, w, T, integrator):
+    """Advance the z part (first 2m columns) of the active sigma points in place, one sample."""
+    m = Jc.shape[1]
+    ns = Xf.shape[0]
+    K1 = w.K1
     if integrator == EULER:
-        minimal_rhs(z, xhat, Jc, Qc, Rc, sdd, c, w, w_k1)
-        for i in range(n2):
-            z[i] += T * w_k1[i]
+        minimal_rhs_rows(Xf, active, xhat, Jc, Qc, Rc, sdd, c, w, K1)
+        for r in range(ns):
+            if active[r]:
+                for i in range(2 * m):
+                    Xf[r, i] += T * K1[r, i]
         return
-    minimal_rhs(z, xhat, Jc, Qc, Rc, sdd, c, w, w_k1)
-    for i in range(n2):
-        w_zt[i] = z[i] + 0.5 * T * w_k1[i]
-    minimal_rhs(w_zt, xhat, Jc, Qc, Rc, sdd, c, w, w_k2)
-    for i in range(n2):
-        w_zt[i] = z[i] + 0.5 * T * w_k2[i]
-    minimal_rhs(w_zt, xhat, Jc, Qc, Rc, sdd, c, w, w_k3)
-    for i in range(n2):
-        w_zt[i] = z[i] + T * w_k3[i]
-    minimal_rhs(w_zt, xhat, Jc, Qc, Rc, sdd, c, w, w_k4)
-    for i in range(n2):
-        z[i] += T / 6.0 * (w_k1[i] + 2.0 * w_k2[i] + 2.0 * w_k3[i] + w_k4[i])
+    K2 = w.K2
+    K3 = w.K3
+    K4 = w.K4
+    Zt = w.Zt
+    minimal_rhs_rows(Xf, active, xhat, Jc, Qc, Rc, sdd, c, w, K1)
+    for r in range(ns):
+        for i in range(2 * m):
+            Zt[r, i] = Xf[r, i] + 0.5 * T * K1[r, i]
+    minimal_rhs_rows(Zt, active, xhat, Jc, Qc, Rc, sdd, c, w, K2)
+    for r in range(ns):
+        for i in range(2 * m):
+            Zt[r, i] = Xf[r, i] + 0.5 * T * K2[r, i]
+    minimal_rhs_rows(Zt, active, xhat, Jc, Qc, Rc, sdd, c, w, K3)
+    for r in range(ns):
+        for i in range(2 * m):
+            Zt[r, i] = Xf[r, i] + T * K3[r, i]
+    minimal_rhs_rows(Zt, active, xhat, Jc, Qc, Rc, sdd, c, w, K4)
+    for r in range(ns):
+        if active[r]:
+            for i in range(2 * m):
+                Xf[r, i] += T / 6.0 * (K1[r, i] + 2.0 * K2[r, i] + 2.0 * K3[r, i] + K4[r, i])
 
 
 @njit
@@ -491,21 +578,22 @@ def dae_ukf_step(x, P, b, J_prev, sdd_prev, s_k, sd_k, y, c, t, w):
     for i in range(nb):
         w_zero[2 * m + i] = b[i]
     repairs = sigma_points_into(w_zero, P, t.scale, w_L, w_X, t.floor)
+    prepare_projection(x, Jc, c, w)
     residual_mode_curvature(x, Jc, Qc, Rc, sdd_prev, c, w, t.static_correction)
     # time step (the offset-only sigma points share the centre's z trajectory)
+    active = w.active
     for i in range(ns):
         for j in range(N):
             w_Xf[i, j] = w_X[i, j]
-    _propagate(w_Xf[0, :2 * m], x, Jc, Qc, Rc, sdd_prev, c, w, t.T, t.integrator)
-    for i in range(1, ns):
-        dz = False
+        moves = 1 if i == 0 else 0
         for j in range(2 * m):
             if w_X[i, j] != 0.0:
-                dz = True
+                moves = 1
                 break
-        if dz:
-            _propagate(w_Xf[i, :2 * m], x, Jc, Qc, Rc, sdd_prev, c, w, t.T, t.integrator)
-        else:
+        active[i] = moves
+    propagate_sigma_points(w_Xf, active, x, Jc, Qc, Rc, sdd_prev, c, w, t.T, t.integrator)
+    for i in range(1, ns):
+        if active[i] == 0:
             for j in range(2 * m):
                 w_Xf[i, j] = w_Xf[0, j]
     unscented_mean_into(w_Xf, t_Wm, w_zm)

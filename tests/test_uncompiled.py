@@ -38,6 +38,15 @@ for family, n in (("pinned", 2), ("clamped", 3)):
     out[key + "_f"] = model.force_vector(q, qd, c)
     out[key + "_C"] = model.constraint_jacobian(q, c)
     out[key + "_qdd"] = model.accelerations_prescribed(q, qd, np.array([1.0, -2.0]), c)[0]
+from estimator_core.dae_ukf import DaeUkfParameters
+from estimator_core.estimator import Estimator, EstimatorParameters
+for n in (1, 2):
+    est = Estimator(rig, EstimatorParameters(dae=DaeUkfParameters(n_modes=n)))
+    est.reset(meas.s[0])
+    batch = est.run(meas.s[1:], meas.kappa[1:])
+    out[f"est{n}_ee"] = batch.ee
+    out[f"est{n}_cov"] = batch.ee_cov
+    out[f"est{n}_kappa"] = batch.kappa
 np.savez(sys.argv[1], **out)
 """
 
