@@ -143,6 +143,17 @@ def estimator_run(xa, Pa, x, P, b, J, sdd_prev, S_meas, K_meas, am, aw, c, t, w,
     return EE, EEV, COV, KAP, OFF, DRV, Q, QD, RES, IT, NIS, ACC
 
 
+def rest_configuration(rig: RigParameters, c, s0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """At rest and undeformed at drive positions s0: rigid angles, q_e = 0, closed (12)-(13)."""
+    a1, a2 = rigid_angles(rig, s0)
+    f = c.phi_J.shape[0] + 2
+    q = np.zeros(f)
+    q[0], q[1] = float(a1), float(a2)
+    Qc, _, Rc = tangent_basis(q, c)
+    q, qd, _, _, _, _ = close_constraints(q, np.zeros(f), s0, np.zeros(2), Qc, Rc, c, 20, 1e-13)
+    return q, qd
+
+
 class Estimator:
     """Estimator block with explicit state: call :meth:`reset`, then :meth:`step` per sample."""
 
@@ -169,12 +180,7 @@ class Estimator:
         s0 = np.asarray(s_meas, dtype=float).reshape(2)
         if not np.all(np.isfinite(s0)):
             raise ValueError("the estimator needs finite encoder readings to start")
-        a1, a2 = rigid_angles(self.rig, s0)
-        q = np.zeros(self.f)
-        q[0], q[1] = float(a1), float(a2)
-        Qc, Jc, Rc = tangent_basis(q, self.c)
-        q, qd, _, _, _, _ = close_constraints(q, np.zeros(self.f), s0, np.zeros(2), Qc, Rc,
-                                              self.c, 20, 1e-13)
+        q, qd = rest_configuration(self.rig, self.c, s0)
         self.xa = np.zeros((2, 3))
         self.xa[:, 0] = s0
         self.Pa = np.repeat(self.params.actuator.initial_covariance()[None], 2, axis=0)

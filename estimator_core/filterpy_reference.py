@@ -29,8 +29,7 @@ from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter, unsce
 
 from .actuator_filter import actuator_model
 from .dae_ukf import DaeUkfParameters
-from .estimator import EstimatorParameters
-from .kinematics import rigid_angles
+from .estimator import EstimatorParameters, rest_configuration
 from .model import (
     close_constraints,
     constraint_velocity_terms,
@@ -165,12 +164,7 @@ class FilterpyEstimator:
         s0 = np.asarray(s_meas, dtype=float).reshape(2)
         if not np.all(np.isfinite(s0)):
             raise ValueError("the estimator needs finite encoder readings to start")
-        a1, a2 = rigid_angles(self.rig, s0)
-        q = np.zeros(self.f)
-        q[0], q[1] = float(a1), float(a2)
-        Qc, _, Rc = tangent_basis(q, self.c)
-        q, qd, _, _, _, _ = close_constraints(q, np.zeros(self.f), s0, np.zeros(2), Qc, Rc,
-                                              self.c, 20, 1e-13)
+        q, qd = rest_configuration(self.rig, self.c, s0)
         self.actuators = [_actuator_ukf(self.params) for _ in range(2)]
         for d, ukf in enumerate(self.actuators):
             ukf.x = np.array([s0[d], 0.0, 0.0])

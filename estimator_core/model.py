@@ -433,18 +433,7 @@ def tangent_basis(q, c):
 def tangent_basis_into(q, c, Ct, Q, R, v):
     """(4) without allocation: Q (f x f) = [Q_c J_c], R (2 x 2) = R_c; Ct (f x 2), v (f,)
     are scratch."""
-    n = c.phi_J.shape[0]
-    phi_J = c.phi_J
-    sa = np.sin(q[0])
-    ca = np.cos(q[0])
-    wJ = _qe_dot(phi_J, q)
-    Ct[0, 0] = -c.l_J * sa - wJ * ca
-    Ct[0, 1] = c.l_J * ca - wJ * sa
-    Ct[1, 0] = c.l_2 * np.sin(q[1])
-    Ct[1, 1] = -c.l_2 * np.cos(q[1])
-    for i in range(n):
-        Ct[2 + i, 0] = -sa * phi_J[i]
-        Ct[2 + i, 1] = ca * phi_J[i]
+    constraint_jacobian_into(q, c, Ct.T)
     householder_qr_into(Ct, Q, R, v)
 
 
