@@ -285,3 +285,42 @@ def test_module_entry_point_prints_one_json_object():
     bad = subprocess.run([sys.executable, "-m", "server.cli", "modes", "--n-modes", "99"],
                          cwd=REPO, capture_output=True, text=True, timeout=120, check=False)
     assert bad.returncode == 2 and bad.stdout == "" and "--n-modes" in bad.stderr
+
+
+# ----------------------------------------------------------------------------- estimator (issue 3)
+
+ESTIMATOR_KEYS = {
+    "ee_est_error_rms_mm", "ee_est_error_max_mm", "ee_rigid_error_rms_mm",
+    "ee_gaugefree_error_rms_mm", "ee_static_error_rms_mm", "curvature_est_error_rms",
+    "curvature_meas_error_rms", "curvature_mode1_est_error_rms", "curvature_bias_est",
+    "curvature_bias_meas", "curvature_est_noise", "curvature_est_max_step", "nees_mean",
+    "nees_dim", "newton_nonconverged", "estimator_us_per_step"}
+
+
+def test_simulate_reports_the_estimator_and_plots(tmp_path, capsys):
+    png = tmp_path / "fig.png"
+    csv_path = tmp_path / "run.csv"
+    assert main(["simulate", "--estimator-modes", "2", "--plot", str(png), "--record",
+                 str(csv_path), "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert ESTIMATOR_KEYS <= set(r)
+    assert r["estimator"]["n_modes"] == 2 and r["estimator"]["gauges"] == [0, 1, 2]
+    assert r["nees_dim"] == 2 and r["nees_mean"] is not None
+    assert r["ee_est_error_rms_mm"] < r["ee_gaugefree_error_rms_mm"]
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    header = csv_path.read_text().splitlines()[0].split(",")
+    assert {"ee_x_est", "ee_y_est", "kappa1_est", "kappa2_est", "kappa3_est"} <= set(header)
+
+
+@pytest.mark.parametrize("argv,words", [
+    (["simulate", "--estimator-modes", "0"], ["--estimator-modes"]),
+    (["simulate", "--estimator-family", "free"], ["--estimator-family"]),
+    (["simulate", "--plot", "out.jpg"], ["--plot", ".png"]),
+])
+def test_simulate_rejects_bad_estimator_options(argv, words, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    for w in words:
+        assert w in err
+    assert not list(tmp_path.iterdir())
