@@ -32,6 +32,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ._jit import njit
+from .linalg import invert_into
 from .model import (
     close_constraints_inplace,
     constraint_velocity_terms_into,
@@ -286,36 +287,7 @@ def prepare_projection(xhat, Jc, c, w):
             for i in range(f):
                 acc += Jc[i, a] * MJ[i, b]
             A[a, b] = acc
-    # Gauss-Jordan inverse of the SPD m x m matrix (pivoting for safety)
-    for i in range(m):
-        for j in range(m):
-            Ainv[i, j] = 1.0 if i == j else 0.0
-    for col in range(m):
-        p = col
-        best = abs(A[col, col])
-        for r in range(col + 1, m):
-            if abs(A[r, col]) > best:
-                best = abs(A[r, col])
-                p = r
-        if p != col:
-            for j in range(m):
-                tmp = A[col, j]
-                A[col, j] = A[p, j]
-                A[p, j] = tmp
-                tmp = Ainv[col, j]
-                Ainv[col, j] = Ainv[p, j]
-                Ainv[p, j] = tmp
-        piv = A[col, col]
-        for j in range(m):
-            A[col, j] /= piv
-            Ainv[col, j] /= piv
-        for r in range(m):
-            if r != col:
-                fac = A[r, col]
-                if fac != 0.0:
-                    for j in range(m):
-                        A[r, j] -= fac * A[col, j]
-                        Ainv[r, j] -= fac * Ainv[col, j]
+    invert_into(A, Ainv)
     u = w.u_sm
     su = 0.0
     for a in range(m):

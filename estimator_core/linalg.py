@@ -52,6 +52,36 @@ def solve_linear_inplace(M, x):
 
 
 @njit
+def invert_into(A, Ainv):
+    """Ainv = A^{-1} by Gauss-Jordan elimination with partial pivoting; A is overwritten."""
+    m = A.shape[0]
+    for i in range(m):
+        for j in range(m):
+            Ainv[i, j] = 1.0 if i == j else 0.0
+    for col in range(m):
+        p = col
+        for r in range(col + 1, m):
+            if abs(A[r, col]) > abs(A[p, col]):
+                p = r
+        if p != col:
+            for j in range(m):
+                A[col, j], A[p, j] = A[p, j], A[col, j]
+                Ainv[col, j], Ainv[p, j] = Ainv[p, j], Ainv[col, j]
+        piv = A[col, col]
+        for j in range(m):
+            A[col, j] /= piv
+            Ainv[col, j] /= piv
+        for r in range(m):
+            if r != col:
+                fac = A[r, col]
+                if fac != 0.0:
+                    for j in range(m):
+                        A[r, j] -= fac * A[col, j]
+                        Ainv[r, j] -= fac * Ainv[col, j]
+    return Ainv
+
+
+@njit
 def householder_qr(A):
     """Full QR of a tall m x k matrix: A = Q[:, :k] R, Q orthogonal (m x m), R (k x k).
 

@@ -457,15 +457,17 @@ def close_constraints_inplace(q, qd, s, sd, Qc, Rc, c, max_iter, tol, r):
     velocity residual, converged)."""
     f = q.shape[0]
     it = 0
-    constraints_into(q, s, c, r)
-    rp0 = r[0]
-    rp1 = r[1]
-    constraint_velocity_residual_into(q, qd, sd, c, r)
-    rv0 = r[0]
-    rv1 = r[1]
-    res_p = max(abs(rp0), abs(rp1))
-    res_v = max(abs(rv0), abs(rv1))
-    while it < max_iter and (res_p > tol or res_v > tol):
+    while True:
+        constraints_into(q, s, c, r)
+        rp0 = r[0]
+        rp1 = r[1]
+        constraint_velocity_residual_into(q, qd, sd, c, r)
+        rv0 = r[0]
+        rv1 = r[1]
+        res_p = max(abs(rp0), abs(rp1))
+        res_v = max(abs(rv0), abs(rv1))
+        if it >= max_iter or (res_p <= tol and res_v <= tol):
+            break
         # eta = R^{-T} c, eta' = R^{-T} c-dot (forward substitution, R upper triangular)
         e0 = rp0 / Rc[0, 0]
         e1 = (rp1 - Rc[0, 1] * e0) / Rc[1, 1]
@@ -475,12 +477,4 @@ def close_constraints_inplace(q, qd, s, sd, Qc, Rc, c, max_iter, tol, r):
             q[i] -= Qc[i, 0] * e0 + Qc[i, 1] * e1
             qd[i] -= Qc[i, 0] * d0 + Qc[i, 1] * d1
         it += 1
-        constraints_into(q, s, c, r)
-        rp0 = r[0]
-        rp1 = r[1]
-        constraint_velocity_residual_into(q, qd, sd, c, r)
-        rv0 = r[0]
-        rv1 = r[1]
-        res_p = max(abs(rp0), abs(rp1))
-        res_v = max(abs(rv0), abs(rv1))
     return it, res_p, res_v, (res_p <= tol and res_v <= tol)
