@@ -182,27 +182,44 @@ def make_tuning(p: DaeUkfParameters, C_kappa: np.ndarray) -> UkfTuning:
                      p.used_static_correction)
 
 
-class UkfWork(NamedTuple):
-    """Scratch arrays of one estimator (allocated once)."""
+class RhsWork(NamedTuple):
+    """Scratch of the minimal equations (6); passed on its own because every array handle a
+    call carries costs a reference-count round trip."""
 
     M: np.ndarray  # (f, f)
     B: np.ndarray  # (f, 2)
     fv: np.ndarray  # (f,)
     g: np.ndarray  # (2,)
-    v2: np.ndarray  # (2,)
-    wq: np.ndarray  # (f,)
+    wq: np.ndarray  # (f,) Q R^{-T} c''
     rhs: np.ndarray  # (f,)
     MJ: np.ndarray  # (f, m)
     A: np.ndarray  # (m, m)
     bm: np.ndarray  # (m,)
     qi: np.ndarray  # (f,)
     qdi: np.ndarray  # (f,)
+    Ainv: np.ndarray  # (m, m) (J^T M(q_hat) J)^{-1} of the step
+    u_sm: np.ndarray  # (m,) Ainv J[0, :] (Sherman-Morrison vector)
+    ref: np.ndarray  # (2,) [M[0,0] at q_hat, J[0,:] . u_sm]
+    d: np.ndarray  # (n_gauges,) quasi-static curvature of the left-out modes
+    qdd: np.ndarray  # (f,) q'' at the expansion point
     zdot: np.ndarray  # (2m,)
-    k1: np.ndarray  # (2m,) RK4 stages
-    k2: np.ndarray
-    k3: np.ndarray
-    k4: np.ndarray
-    zt: np.ndarray  # (2m,)
+    Z0: np.ndarray  # (1, 2m) zero row (expansion point)
+    O1: np.ndarray  # (1, 2m)
+
+
+class StageWork(NamedTuple):
+    K1: np.ndarray  # (ns, 2m) RK4 stages of all sigma points
+    K2: np.ndarray
+    K3: np.ndarray
+    K4: np.ndarray
+    Zt: np.ndarray  # (ns, 2m)
+
+
+class UkfWork(NamedTuple):
+    """Scratch arrays of one estimator (allocated once)."""
+
+    rw: RhsWork
+    sw: StageWork
     L: np.ndarray  # (N, N)
     X: np.ndarray  # (2N+1, N) sigma points
     Xf: np.ndarray  # (2N+1, N) propagated
@@ -221,8 +238,6 @@ class UkfWork(NamedTuple):
     acc: np.ndarray  # (nb,) accepted flags as float
     Gq: np.ndarray  # (2, f)
     Gvq: np.ndarray  # (2, f)
-    d: np.ndarray  # (n_gauges,) quasi-static curvature of the left-out modes
-    qdd: np.ndarray  # (f,) q'' at the expansion point
     Ct: np.ndarray  # (f, 2) C^T (QR work)
     Qf: np.ndarray  # (f, f) [Q_c J_c] of the step's expansion point
     Rc: np.ndarray  # (2, 2) R_c
@@ -230,16 +245,6 @@ class UkfWork(NamedTuple):
     Gz: np.ndarray  # (4, 2m) end-effector [p; v] sensitivity to z
     Gs: np.ndarray  # (4, 2) ... to one drive's [s, s']
     r2: np.ndarray  # (2,)
-    Ainv: np.ndarray  # (m, m) (J^T M(q_hat) J)^{-1} of the step
-    u_sm: np.ndarray  # (m,) Ainv J[0, :] (Sherman-Morrison vector)
-    ref: np.ndarray  # (2,) [M[0,0] at q_hat, J[0,:] . u_sm]
-    K1: np.ndarray  # (ns, 2m) RK4 stages of all sigma points
-    K2: np.ndarray
-    K3: np.ndarray
-    K4: np.ndarray
-    Zt: np.ndarray  # (ns, 2m)
-    Z0: np.ndarray  # (1, 2m) zero row (expansion point)
-    O1: np.ndarray  # (1, 2m)
     active: np.ndarray  # (ns,) int64: 1 where a sigma point moves z
 
 
@@ -248,20 +253,19 @@ def make_work(f, nb, ng):
     m = f - 2
     N = 2 * m + nb
     ns = 2 * N + 1
-    return UkfWork(np.zeros((f, f)), np.zeros((f, 2)), np.zeros(f), np.zeros(2), np.zeros(2),
-                   np.zeros(f), np.zeros(f), np.zeros((f, m)), np.zeros((m, m)), np.zeros(m),
-                   np.zeros(f), np.zeros(f), np.zeros(2 * m), np.zeros(2 * m), np.zeros(2 * m),
-                   np.zeros(2 * m), np.zeros(2 * m), np.zeros(2 * m), np.zeros((N, N)),
-                   np.zeros((ns, N)), np.zeros((ns, N)), np.zeros(N), np.zeros(N),
-                   np.zeros((N, N)), np.zeros((ns, nb)), np.zeros(nb), np.zeros((nb, nb)),
-                   np.zeros((N, nb)), np.zeros((N, N)), np.zeros((N, N)), np.zeros((nb, nb)),
-                   np.zeros((N, nb)), np.zeros(nb), np.zeros(nb), np.zeros((2, f)),
-                   np.zeros((2, f)), np.zeros(ng), np.zeros(f), np.zeros((f, 2)),
-                   np.zeros((f, f)), np.zeros((2, 2)), np.zeros(f), np.zeros((4, 2 * m)),
-                   np.zeros((4, 2)), np.zeros(2), np.zeros((m, m)), np.zeros(m), np.zeros(2),
-                   np.zeros((ns, 2 * m)), np.zeros((ns, 2 * m)), np.zeros((ns, 2 * m)),
-                   np.zeros((ns, 2 * m)), np.zeros((ns, 2 * m)), np.zeros((1, 2 * m)),
-                   np.zeros((1, 2 * m)), np.zeros(ns, dtype=np.int64))
+    rw = RhsWork(np.zeros((f, f)), np.zeros((f, 2)), np.zeros(f), np.zeros(2), np.zeros(f),
+                 np.zeros(f), np.zeros((f, m)), np.zeros((m, m)), np.zeros(m), np.zeros(f),
+                 np.zeros(f), np.zeros((m, m)), np.zeros(m), np.zeros(2), np.zeros(ng),
+                 np.zeros(f), np.zeros(2 * m), np.zeros((1, 2 * m)), np.zeros((1, 2 * m)))
+    sw = StageWork(np.zeros((ns, 2 * m)), np.zeros((ns, 2 * m)), np.zeros((ns, 2 * m)),
+                   np.zeros((ns, 2 * m)), np.zeros((ns, 2 * m)))
+    return UkfWork(rw, sw, np.zeros((N, N)), np.zeros((ns, N)), np.zeros((ns, N)), np.zeros(N),
+                   np.zeros(N), np.zeros((N, N)), np.zeros((ns, nb)), np.zeros(nb),
+                   np.zeros((nb, nb)), np.zeros((N, nb)), np.zeros((N, N)), np.zeros((N, N)),
+                   np.zeros((nb, nb)), np.zeros((N, nb)), np.zeros(nb), np.zeros(nb),
+                   np.zeros((2, f)), np.zeros((2, f)), np.zeros((f, 2)), np.zeros((f, f)),
+                   np.zeros((2, 2)), np.zeros(f), np.zeros((4, 2 * m)), np.zeros((4, 2)),
+                   np.zeros(2), np.zeros(ns, dtype=np.int64))
 
 
 @njit
@@ -419,11 +423,11 @@ def residual_mode_curvature(x, Jc, Qc, Rc, sdd, c, w, use):
 
 
 @njit
-def propagate_sigma_points(Xf, active, xhat, Jc, Qc, Rc, sdd, c, w, T, integrator):
+def propagate_sigma_points(Xf, active, xhat, Jc, Qc, Rc, sdd, c, w, sw, T, integrator):
     """Advance the z part (first 2m columns) of the active sigma points in place, one sample."""
     m = Jc.shape[1]
     ns = Xf.shape[0]
-    K1 = w.K1
+    K1 = sw.K1
     if integrator == EULER:
         minimal_rhs_rows(Xf, active, xhat, Jc, Qc, Rc, sdd, c, w, K1)
         for r in range(ns):
@@ -431,10 +435,10 @@ def propagate_sigma_points(Xf, active, xhat, Jc, Qc, Rc, sdd, c, w, T, integrato
                 for i in range(2 * m):
                     Xf[r, i] += T * K1[r, i]
         return
-    K2 = w.K2
-    K3 = w.K3
-    K4 = w.K4
-    Zt = w.Zt
+    K2 = sw.K2
+    K3 = sw.K3
+    K4 = sw.K4
+    Zt = sw.Zt
     minimal_rhs_rows(Xf, active, xhat, Jc, Qc, Rc, sdd, c, w, K1)
     for r in range(ns):
         for i in range(2 * m):
@@ -455,13 +459,10 @@ def propagate_sigma_points(Xf, active, xhat, Jc, Qc, Rc, sdd, c, w, T, integrato
 
 
 @njit
-def transport_covariance(P, J_new, J_old, m, w):
+def transport_covariance(P, J_new, J_old, m, T2, w_tmpNN):
     """P <- T2 P T2^T with T2 = blockdiag(J_new^T J_old, J_new^T J_old, I) (in place)."""
-    w_T2 = w.T2
-    w_tmpNN = w.tmpNN
     N = P.shape[0]
     f = J_new.shape[0]
-    T2 = w_T2
     for i in range(N):
         for j in range(N):
             T2[i, j] = 1.0 if i == j else 0.0
@@ -523,10 +524,11 @@ def dae_ukf_step(x, P, b, J_prev, sdd_prev, s_k, sd_k, y, c, t, w):
     w_Xf = w.Xf
     w_Y = w.Y
     w_acc = w.acc
-    w_d = w.d
+    rw = w.rw
+    w_d = rw.d
     w_nu = w.nu
-    w_qdi = w.qdi
-    w_qi = w.qi
+    w_qdi = rw.qdi
+    w_qi = rw.qi
     w_ym = w.ym
     w_zero = w.zero
     w_zm = w.zm
@@ -540,7 +542,7 @@ def dae_ukf_step(x, P, b, J_prev, sdd_prev, s_k, sd_k, y, c, t, w):
     Qc = w.Qf[:, :2]
     Jc = w.Qf[:, 2:]
     Rc = w.Rc
-    transport_covariance(P, Jc, J_prev, m, w)
+    transport_covariance(P, Jc, J_prev, m, w.T2, w.tmpNN)
     for i in range(f):
         for j in range(m):
             J_prev[i, j] = Jc[i, j]
@@ -550,8 +552,8 @@ def dae_ukf_step(x, P, b, J_prev, sdd_prev, s_k, sd_k, y, c, t, w):
     for i in range(nb):
         w_zero[2 * m + i] = b[i]
     repairs = sigma_points_into(w_zero, P, t.scale, w_L, w_X, t.floor)
-    prepare_projection(x, Jc, c, w)
-    residual_mode_curvature(x, Jc, Qc, Rc, sdd_prev, c, w, t.static_correction)
+    prepare_projection(x, Jc, c, rw)
+    residual_mode_curvature(x, Jc, Qc, Rc, sdd_prev, c, rw, t.static_correction)
     # time step (the offset-only sigma points share the centre's z trajectory)
     active = w.active
     for i in range(ns):
@@ -563,7 +565,8 @@ def dae_ukf_step(x, P, b, J_prev, sdd_prev, s_k, sd_k, y, c, t, w):
                 moves = 1
                 break
         active[i] = moves
-    propagate_sigma_points(w_Xf, active, x, Jc, Qc, Rc, sdd_prev, c, w, t.T, t.integrator)
+    propagate_sigma_points(w_Xf, active, x, Jc, Qc, Rc, sdd_prev, c, rw, w.sw, t.T,
+                           t.integrator)
     for i in range(1, ns):
         if active[i] == 0:
             for j in range(2 * m):
@@ -690,7 +693,7 @@ def dae_ukf_step(x, P, b, J_prev, sdd_prev, s_k, sd_k, y, c, t, w):
 
 
 @njit
-def ee_estimate_into(x, P, s, sd, Ps, c, Jc_q, w, out_p, out_v, cov):
+def ee_estimate_into(x, P, s, sd, Ps, c, Jc_q, w, out_p, out_v, cov):  # w: UkfWork
     """End-effector position and velocity of the estimate and their 4x4 covariance
     G_z P_zz G_z^T + G_s P_s G_s^T ([px, py, vx, vy]).
 

@@ -82,7 +82,7 @@ def estimator_step(xa, Pa, x, P, b, J, sdd_prev, s_meas, kappa_meas, am, aw, c, 
     counts (int64, 6): steps, newton_nonconverged, gauge_gated, gauge_missing,
     encoder_missing, cholesky_repairs (accumulated). Returns the DAE step's health tuple.
     """
-    w_d = w.d
+    w_d = w.rw.d
     skipped, rep_a = actuator_filters_step(xa, Pa, s_meas, am, aw)
     s_k = np.empty(2)
     sd_k = np.empty(2)

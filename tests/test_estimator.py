@@ -202,7 +202,8 @@ def test_covariance_transport_projects_the_tangent_covariance(seed, ds):
     A = rng.standard_normal((2 * m + nb, 2 * m + nb))
     P = A @ A.T
     P_new = P.copy()
-    transport_covariance(P_new, J_new, J_old, m, make_work(m + 2, nb, 3))
+    w = make_work(m + 2, nb, 3)
+    transport_covariance(P_new, J_new, J_old, m, w.T2, w.tmpNN)
     for blk in (slice(0, m), slice(m, 2 * m)):
         old_q = J_old @ P[blk, blk] @ J_old.T
         proj = J_new @ J_new.T
