@@ -46,6 +46,19 @@ def _qe_dot(vec, q):
 
 
 @njit
+def _qe_quadratic(A, q):
+    """q_e^T A q_e for q = [alpha_1, alpha_2, q_e]."""
+    n = A.shape[0]
+    s = 0.0
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += A[i, j] * q[2 + j]
+        s += q[2 + i] * acc
+    return s
+
+
+@njit
 def mass_matrix(q, c):
     """Symmetric positive definite M(q) of (1a)."""
     return mass_matrix_into(q, c, np.empty((q.shape[0], q.shape[0])))
@@ -61,12 +74,7 @@ def mass_matrix_into(q, c, M):
     for i in range(n + 2):
         for j in range(n + 2):
             M[i, j] = 0.0
-    qMq = 0.0
-    for i in range(n):
-        acc = 0.0
-        for j in range(n):
-            acc += M_ww[i, j] * q[2 + j]
-        qMq += q[2 + i] * acc
+    qMq = _qe_quadratic(M_ww, q)
     M[0, 0] = c.J_xx + qMq + c.J_E
     for i in range(n):
         M[0, 2 + i] = m_ae[i]
@@ -90,12 +98,7 @@ def solve_mass_columns_into(q, R, c, Y):
     u_ae = c.u_ae
     M_ee_inv = c.M_ee_inv
     I_2 = c.I_2
-    qMq = 0.0
-    for i in range(n):
-        acc = 0.0
-        for j in range(n):
-            acc += M_ww[i, j] * q[2 + j]
-        qMq += q[2 + i] * acc
+    qMq = _qe_quadratic(M_ww, q)
     schur = c.m_aa_rigid_schur + qMq
     for col in range(k):
         ya = R[0, col]
