@@ -46,7 +46,13 @@ from .model import (
 )
 from .modes import MAX_MODES, MODE_FAMILIES
 from .params import ParameterError
-from .ukf import merwe_weights, sigma_points_into, unscented_cov_into, unscented_mean_into
+from .ukf import (
+    cholesky_into,
+    merwe_weights,
+    sigma_points_into,
+    unscented_cov_into,
+    unscented_mean_into,
+)
 
 INTEGRATORS = ("euler", "rk4")
 _ONE = np.ones(1, dtype=np.int64)
@@ -626,32 +632,19 @@ def dae_ukf_step(x, P, b, J_prev, sdd_prev, s_k, sd_k, y, c, t, w):
             for r in range(N):
                 w_Ka[r, ia] = w_Pzy[r, gi]
             ia += 1
-        # K = Pzy_a Sa^{-1}: solve Sa K^T = Pzy_a^T column by column via Cholesky of Sa
-        Sa = w_Sa[:n_acc, :n_acc]
+    # K = Pzy_a Sa^{-1} through the Cholesky factor of Sa (PD: R > 0)
+    if n_acc > 0 and not cholesky_into(w_Sa[:n_acc, :n_acc], w_L[:n_acc, :n_acc]):
+        n_acc = 0
+    if n_acc > 0:
         Lc = w_L[:n_acc, :n_acc]
-        for i in range(n_acc):
-            for j in range(n_acc):
-                Lc[i, j] = 0.0
-        for j in range(n_acc):
-            s = Sa[j, j]
-            for k in range(j):
-                s -= Lc[j, k] * Lc[j, k]
-            d = np.sqrt(s)
-            Lc[j, j] = d
-            for i in range(j + 1, n_acc):
-                s = Sa[i, j]
-                for k in range(j):
-                    s -= Lc[i, k] * Lc[j, k]
-                Lc[i, j] = s / d
-        # whitened innovation e = L^{-1} nu; NIS = e.e
+        # whitened innovation e = L^{-1} nu (in place on nu); NIS = e.e
         nis = 0.0
         for i in range(n_acc):
             s = w_nu[i]
             for k in range(i):
-                s -= Lc[i, k] * w_ym[k]  # ym reused as scratch for e
-            w_ym[i] = s / Lc[i, i]
-        for i in range(n_acc):
-            nis += w_ym[i] * w_ym[i]
+                s -= Lc[i, k] * w_nu[k]
+            w_nu[i] = s / Lc[i, i]
+            nis += w_nu[i] * w_nu[i]
         # G = Pzy_a L^{-T} (N x n_acc): z+ = zm + G e, P+ = Pm - G G^T
         for r in range(N):
             for i in range(n_acc):
@@ -662,7 +655,7 @@ def dae_ukf_step(x, P, b, J_prev, sdd_prev, s_k, sd_k, y, c, t, w):
         for r in range(N):
             acc = 0.0
             for i in range(n_acc):
-                acc += w_Ka[r, i] * w_ym[i]
+                acc += w_Ka[r, i] * w_nu[i]
             w_zm[r] += acc
         for r in range(N):
             for s_ in range(N):

@@ -84,11 +84,8 @@ def estimator_step(xa, Pa, x, P, b, J, sdd_prev, s_meas, kappa_meas, am, aw, c, 
     """
     w_d = w.rw.d
     skipped, rep_a = actuator_filters_step(xa, Pa, s_meas, am, aw)
-    s_k = np.empty(2)
-    sd_k = np.empty(2)
-    for d in range(2):
-        s_k[d] = xa[d, 0]
-        sd_k[d] = xa[d, 1]
+    s_k = xa[:, 0]  # views: drive position and velocity estimates of this sample
+    sd_k = xa[:, 1]
     health = dae_ukf_step(x, P, b, J, sdd_prev, s_k, sd_k, kappa_meas, c, t, w)
     for d in range(2):
         sdd_prev[d] = xa[d, 2]
