@@ -167,11 +167,6 @@ def singer_ukf_step(x, P, y, m, w):
     return True, repairs
 
 
-class ActuatorFilterState(NamedTuple):
-    x: np.ndarray  # (2, 3): per drive [s, s', s'']
-    P: np.ndarray  # (2, 3, 3)
-
-
 @njit
 def actuator_filters_step(x, P, y, m, w):
     """Both drives: x (2, 3), P (2, 3, 3), y (2,) encoder readings. Returns (skipped, repairs)."""

@@ -82,22 +82,10 @@ def invert_into(A, Ainv):
 
 
 @njit
-def householder_qr(A):
-    """Full QR of a tall m x k matrix: A = Q[:, :k] R, Q orthogonal (m x m), R (k x k).
-
-    Used on C^T for eq. (4): Q = [Q_c J_c].
-    """
-    m, k = A.shape
-    Q = np.empty((m, m))
-    R = np.empty((k, k))
-    householder_qr_into(A.copy(), Q, R, np.empty(m))
-    return Q, R
-
-
-@njit
 def householder_qr_into(W, Q, R, v):
-    """:func:`householder_qr` without allocation: W (m x k) is overwritten (work), results in
-    Q (m x m) and R (k x k), v (m,) is scratch."""
+    """Full Householder QR of a tall W (m x k) without allocation: W = Q[:, :k] R for the W
+    given; W is overwritten (work), Q (m x m) orthogonal and R (k x k) upper triangular are the
+    results, v (m,) is scratch. Used on C^T for eq. (4): Q = [Q_c J_c]."""
     m, k = W.shape
     for i in range(m):
         for j in range(m):
@@ -137,16 +125,3 @@ def householder_qr_into(W, Q, R, v):
     for i in range(k):
         for col in range(k):
             R[i, col] = W[i, col] if col >= i else 0.0
-
-
-@njit
-def solve_upper_transposed(R, b):
-    """Solve R^T x = b for upper-triangular R (forward substitution): R_c^{-T} of (6), (12)."""
-    n = R.shape[0]
-    x = np.empty(n)
-    for i in range(n):
-        s = b[i]
-        for j in range(i):
-            s -= R[j, i] * x[j]
-        x[i] = s / R[i, i]
-    return x

@@ -116,16 +116,6 @@ def solve_mass_columns_into(q, R, c, Y):
 
 
 @njit
-def solve_mass(q, r, c):
-    """M(q)^{-1} r (see :func:`solve_mass_columns_into`)."""
-    R = np.empty((r.shape[0], 1))
-    R[:, 0] = r
-    Y = np.empty((r.shape[0], 1))
-    solve_mass_columns_into(q, R, c, Y)
-    return Y[:, 0].copy()
-
-
-@njit
 def force_vector_into(q, qd, c, out):
     """f of (1a): Coriolis/centrifugal terms, elastic stiffness and Kelvin-Voigt damping."""
     n = c.phi_J.shape[0]

@@ -256,19 +256,3 @@ def rk4_step(x, cmd, h, n_sub, drive_mode, drive, c, newton_iter, tol, w):
         x[i] = q2[i]
         x[f + i] = qd2[i]
     return rp, rv, it, ok
-
-
-@njit
-def rk4_run(x0, cmds, h, n_sub, drive_mode, drive, c, newton_iter, tol):
-    """Integrate len(cmds) samples; cmds has shape (N, 3, 2). Returns the states after each
-    sample (N, len(x0)) and per-sample residual maxima (N,)."""
-    N = cmds.shape[0]
-    X = np.empty((N, x0.shape[0]))
-    R = np.empty(N)
-    x = x0.copy()
-    w = make_workspace((x0.shape[0] - 5) // 2)
-    for k in range(N):
-        rp, rv, _, _ = rk4_step(x, cmds[k], h, n_sub, drive_mode, drive, c, newton_iter, tol, w)
-        X[k] = x
-        R[k] = max(rp, rv)
-    return X, R
