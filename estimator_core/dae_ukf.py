@@ -281,7 +281,8 @@ def prepare_projection(xhat, Jc, c, w):
     term (M00 - M00_hat) j0 j0^T, j0 = J[0, :], which Sherman-Morrison handles in O(m^2)."""
     f = Jc.shape[0]
     m = Jc.shape[1]
-    M = mass_matrix_into(xhat[:f], c, w.M)
+    M = w.M
+    mass_matrix_into(xhat[:f], c, M)
     MJ = w.MJ
     A = w.A
     Ainv = w.Ainv
@@ -376,7 +377,6 @@ def minimal_rhs_rows(Z, active, xhat, Jc, Qc, Rc, sdd, c, w, OUT):
             for i in range(f):
                 acc += Jc[i, a] * qdi[i]
             OUT[r, a] = acc  # xi' of (6a): J^T q' (J^T Q = 0)
-    return OUT
 
 
 @njit
@@ -396,7 +396,7 @@ def residual_mode_curvature(x, Jc, Qc, Rc, sdd, c, w, use):
     if not use:
         for g in range(ng):
             w_d[g] = 0.0
-        return w_d
+        return
     f = Jc.shape[0]
     m = Jc.shape[1]
     w.Z0[0, :] = 0.0
@@ -425,7 +425,7 @@ def residual_mode_curvature(x, Jc, Qc, Rc, sdd, c, w, use):
     e2lam = -sa * lam0 + ca * lam1
     for g in range(ng):
         w_d[g] = c.kr_s[g] * sa * sdd[0] - c.kr_a[g] * w_qdd[0] + c.kr_J[g] * e2lam
-    return w_d
+    return
 
 
 @njit
@@ -700,7 +700,9 @@ def ee_estimate_into(x, P, s, sd, Ps, c, Jc_q, w, out_p, out_v, cov):  # w: UkfW
     qd = x[f:]
     ee_position_into(q, s, c, out_p)
     ee_velocity_into(q, qd, s, sd, c, out_v)
-    Gq, Gvq = ee_position_jacobian_into(q, qd, c, w_Gq, w_Gvq)
+    Gq = w_Gq
+    Gvq = w_Gvq
+    ee_position_jacobian_into(q, qd, c, Gq, Gvq)
     Qc = w.Qf[:, :2]  # basis of the step's expansion point, the one P lives in
     Rc = w.Rc
     # closure sensitivity to the drives: dq = D_s ds with D_s = -Q_c R_c^{-T} c_s
@@ -756,6 +758,5 @@ def ee_estimate_into(x, P, s, sd, Ps, c, Jc_q, w, out_p, out_v, cov):  # w: UkfW
                     for j in range(2):
                         acc += Gs[r, i] * Ps[d, i, j] * Gs[s_, j]
                 cov[r, s_] += acc
-    return cov
 
 

@@ -12,7 +12,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._jit import njit
+from ._jit import njit, njit_borrowing
 from .actuator_filter import (
     ActuatorFilterParameters,
     actuator_filters_step,
@@ -103,25 +103,15 @@ def estimator_step(xa, Pa, x, P, b, J, sdd_prev, s_meas, kappa_meas, am, aw, c, 
     return health
 
 
-@njit
-def estimator_run(xa, Pa, x, P, b, J, sdd_prev, S_meas, K_meas, am, aw, c, t, w, counts):
-    """Run the estimator over N samples (S_meas (N, 2), K_meas (N, n_gauges))."""
+@njit_borrowing
+def estimator_run_into(xa, Pa, x, P, b, J, sdd_prev, S_meas, K_meas, am, aw, c, t, w, counts,
+                       EE, EEV, COV, KAP, OFF, DRV, Q, QD, RES, IT, NIS, ACC):
+    """Run the estimator over N samples (S_meas (N, 2), K_meas (N, n_gauges)) into the
+    preallocated outputs of :class:`EstimatorBatch` (same order). Allocation-free, without
+    reference counting (see :func:`~estimator_core._jit.njit_borrowing`)."""
     N = S_meas.shape[0]
     f = J.shape[0]
-    ng = K_meas.shape[1]
     nb = b.shape[0]
-    EE = np.empty((N, 2))
-    EEV = np.empty((N, 2))
-    COV = np.empty((N, 4, 4))
-    KAP = np.empty((N, ng))
-    OFF = np.empty((N, nb))
-    DRV = np.empty((N, 2, 3))
-    Q = np.empty((N, f))
-    QD = np.empty((N, f))
-    RES = np.empty(N)
-    IT = np.empty(N, dtype=np.int64)
-    NIS = np.empty(N)
-    ACC = np.empty(N, dtype=np.int64)
     for k in range(N):
         h = estimator_step(xa, Pa, x, P, b, J, sdd_prev, S_meas[k], K_meas[k], am, aw, c, t,
                            w, EE[k], EEV[k], COV[k], KAP[k], counts)
@@ -137,7 +127,14 @@ def estimator_run(xa, Pa, x, P, b, J, sdd_prev, S_meas, K_meas, am, aw, c, t, w,
         IT[k] = h[2]
         NIS[k] = h[4]
         ACC[k] = h[5]
-    return EE, EEV, COV, KAP, OFF, DRV, Q, QD, RES, IT, NIS, ACC
+
+
+def allocate_batch(N: int, f: int, n_gauges: int, n_used: int) -> EstimatorBatch:
+    """Uninitialised output arrays of :func:`estimator_run_into` for N samples."""
+    return EstimatorBatch(np.empty((N, 2)), np.empty((N, 2)), np.empty((N, 4, 4)),
+                          np.empty((N, n_gauges)), np.empty((N, n_used)), np.empty((N, 2, 3)),
+                          np.empty((N, f)), np.empty((N, f)), np.empty(N),
+                          np.empty(N, dtype=np.int64), np.empty(N), np.empty(N, dtype=np.int64))
 
 
 def rest_configuration(rig: RigParameters, c, s0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -222,9 +219,11 @@ class Estimator:
         if S.ndim != 2 or S.shape[1] != 2 or K.shape != (S.shape[0], self.c.C_kappa.shape[0]):
             raise ValueError(f"expected S (N, 2) and K (N, {self.c.C_kappa.shape[0]}), "
                              f"got {S.shape} and {K.shape}")
-        out = estimator_run(self.xa, self.Pa, self.x, self.P, self.b, self.J, self.sdd_prev,
-                            S, K, self._am, self._aw, self.c, self.tuning, self._w, self.counts)
-        return EstimatorBatch(*out)
+        out = allocate_batch(S.shape[0], self.f, K.shape[1], self.n_used)
+        estimator_run_into(self.xa, self.Pa, self.x, self.P, self.b, self.J, self.sdd_prev,
+                           S, K, self._am, self._aw, self.c, self.tuning, self._w, self.counts,
+                           *out)
+        return out
 
     @property
     def counters(self) -> EstimatorCounters:

@@ -13,7 +13,9 @@ from ._jit import njit
 @njit
 def solve_linear(A, b):
     """Solve A x = b by Gaussian elimination with partial pivoting (A, b are not modified)."""
-    return solve_linear_inplace(A.copy(), b.copy())
+    x = b.copy()
+    solve_linear_inplace(A.copy(), x)
+    return x
 
 
 @njit
@@ -48,7 +50,6 @@ def solve_linear_inplace(M, x):
         for j in range(k + 1, n):
             s -= M[k, j] * x[j]
         x[k] = s / M[k, k]
-    return x
 
 
 @njit
@@ -78,7 +79,6 @@ def invert_into(A, Ainv):
                     for j in range(m):
                         A[r, j] -= fac * A[col, j]
                         Ainv[r, j] -= fac * Ainv[col, j]
-    return Ainv
 
 
 @njit
@@ -125,3 +125,62 @@ def householder_qr_into(W, Q, R, v):
     for i in range(k):
         for col in range(k):
             R[i, col] = W[i, col] if col >= i else 0.0
+
+
+@njit
+def symmetric_eigen_inplace(A, V, w, max_sweeps=50):
+    """Eigen-decomposition A = V diag(w) V^T of a symmetric A by cyclic Jacobi rotations,
+    without allocation (A is overwritten, V (n x n) and w (n,) receive the result).
+
+    Used where LAPACK's ``eigh`` would allocate (covariance repair inside the allocation-free
+    estimator loop). Converges quadratically; stops when the off-diagonal mass is below
+    1e-30 of the total or after ``max_sweeps`` sweeps. Returns the number of sweeps used.
+    """
+    n = A.shape[0]
+    for i in range(n):
+        for j in range(n):
+            V[i, j] = 1.0 if i == j else 0.0
+    total = 0.0
+    for i in range(n):
+        for j in range(n):
+            total += A[i, j] * A[i, j]
+    sweeps = 0
+    while sweeps < max_sweeps:
+        off = 0.0
+        for i in range(n):
+            for j in range(i + 1, n):
+                off += A[i, j] * A[i, j]
+        if off <= 1e-30 * total or off == 0.0:
+            break
+        sweeps += 1
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                apq = A[p, q]
+                if apq == 0.0:
+                    continue
+                theta = (A[q, q] - A[p, p]) / (2.0 * apq)
+                t = 1.0 / (abs(theta) + np.sqrt(theta * theta + 1.0))
+                if theta < 0.0:
+                    t = -t
+                cs = 1.0 / np.sqrt(t * t + 1.0)
+                sn = t * cs
+                for k in range(n):  # A <- A G (columns p, q)
+                    akp = A[k, p]
+                    akq = A[k, q]
+                    A[k, p] = cs * akp - sn * akq
+                    A[k, q] = sn * akp + cs * akq
+                for k in range(n):  # A <- G^T A (rows p, q)
+                    apk = A[p, k]
+                    aqk = A[q, k]
+                    A[p, k] = cs * apk - sn * aqk
+                    A[q, k] = sn * apk + cs * aqk
+                A[p, q] = 0.0
+                A[q, p] = 0.0
+                for k in range(n):
+                    vkp = V[k, p]
+                    vkq = V[k, q]
+                    V[k, p] = cs * vkp - sn * vkq
+                    V[k, q] = sn * vkp + cs * vkq
+    for i in range(n):
+        w[i] = A[i, i]
+    return sweeps

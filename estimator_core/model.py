@@ -6,6 +6,10 @@ r = P_1 + l e_1 + w e_2 with w = phi(l)^T q_e, e_1 = (cos alpha_1, sin alpha_1),
 e_2 = (-sin alpha_1, cos alpha_1). Geometrically linear elasticity, no gravity (horizontal plane).
 
 All kernels take the :class:`~estimator_core.modes.ModelConstants` tuple ``c`` and plain arrays.
+The ``*_into`` / ``*_inplace`` kernels write into the arrays they are given and return no array:
+they run below reference-count-free entry points (:func:`~estimator_core._jit.njit_borrowing`,
+checked by ``tests/test_borrowing.py``); the allocating forms without the suffix are for Python
+callers and tests.
 """
 
 from __future__ import annotations
@@ -61,7 +65,9 @@ def _qe_quadratic(A, q):
 @njit
 def mass_matrix(q, c):
     """Symmetric positive definite M(q) of (1a)."""
-    return mass_matrix_into(q, c, np.empty((q.shape[0], q.shape[0])))
+    out = np.empty((q.shape[0], q.shape[0]))
+    mass_matrix_into(q, c, out)
+    return out
 
 
 @njit
@@ -82,7 +88,6 @@ def mass_matrix_into(q, c, M):
         for j in range(n):
             M[2 + i, 2 + j] = M_ee[i, j]
     M[1, 1] = c.I_2
-    return M
 
 
 @njit
@@ -112,7 +117,6 @@ def solve_mass_columns_into(q, R, c, Y):
             for j in range(n):
                 acc += M_ee_inv[i, j] * R[2 + j, col]
             Y[2 + i, col] = acc - u_ae[i] * ya
-    return Y
 
 
 @njit
@@ -136,12 +140,13 @@ def force_vector_into(q, qd, c, out):
         out[2 + i] = ad * ad * mq - kq - dq
     out[0] = -2.0 * ad * fa
     out[1] = 0.0
-    return out
 
 
 @njit
 def force_vector(q, qd, c):
-    return force_vector_into(q, qd, c, np.empty(q.shape[0]))
+    out = np.empty(q.shape[0])
+    force_vector_into(q, qd, c, out)
+    return out
 
 
 @njit
@@ -158,12 +163,13 @@ def input_matrix_into(q, c, B):
     for i in range(n):
         B[2 + i, 0] = sa * S_phi[i]
         B[2 + i, 1] = 0.0
-    return B
 
 
 @njit
 def input_matrix(q, c):
-    return input_matrix_into(q, c, np.empty((q.shape[0], 2)))
+    out = np.empty((q.shape[0], 2))
+    input_matrix_into(q, c, out)
+    return out
 
 
 @njit
@@ -174,12 +180,13 @@ def constraints_into(q, s, c, r):
     wJ = _qe_dot(c.phi_J, q)
     r[0] = (c.x_10 + s[0] + c.l_J * ca - wJ * sa) - (c.x_20 + s[1] + c.l_2 * np.cos(q[1]))
     r[1] = (c.l_J * sa + wJ * ca) - c.l_2 * np.sin(q[1])
-    return r
 
 
 @njit
 def constraints(q, s, c):
-    return constraints_into(q, s, c, np.empty(2))
+    out = np.empty(2)
+    constraints_into(q, s, c, out)
+    return out
 
 
 @njit
@@ -197,12 +204,13 @@ def constraint_jacobian_into(q, c, C):
     for i in range(n):
         C[0, 2 + i] = -sa * phi_J[i]
         C[1, 2 + i] = ca * phi_J[i]
-    return C
 
 
 @njit
 def constraint_jacobian(q, c):
-    return constraint_jacobian_into(q, c, np.empty((2, q.shape[0])))
+    out = np.empty((2, q.shape[0]))
+    constraint_jacobian_into(q, c, out)
+    return out
 
 
 @njit
@@ -224,12 +232,13 @@ def constraint_velocity_terms_into(q, qd, c, g):
     bd = qd[1]
     g[0] = -ad * ad * (c.l_J * ca - wJ * sa) - 2.0 * ad * wJd * ca + bd * bd * c.l_2 * np.cos(q[1])
     g[1] = -ad * ad * (c.l_J * sa + wJ * ca) - 2.0 * ad * wJd * sa + bd * bd * c.l_2 * np.sin(q[1])
-    return g
 
 
 @njit
 def constraint_velocity_terms(q, qd, c):
-    return constraint_velocity_terms_into(q, qd, c, np.empty(2))
+    out = np.empty(2)
+    constraint_velocity_terms_into(q, qd, c, out)
+    return out
 
 
 @njit
@@ -250,12 +259,13 @@ def constraint_velocity_residual_into(q, qd, sd, c, r):
     r[0] = ((-c.l_J * sa - wJ * ca) * qd[0] + c.l_2 * np.sin(q[1]) * qd[1] - sa * wJd
             + sd[0] - sd[1])
     r[1] = (c.l_J * ca - wJ * sa) * qd[0] - c.l_2 * np.cos(q[1]) * qd[1] + ca * wJd
-    return r
 
 
 @njit
 def constraint_velocity_residual(q, qd, sd, c):
-    return constraint_velocity_residual_into(q, qd, sd, c, np.empty(2))
+    out = np.empty(2)
+    constraint_velocity_residual_into(q, qd, sd, c, out)
+    return out
 
 
 @njit
@@ -266,12 +276,13 @@ def ee_position_into(q, s, c, p):
     wL = _qe_dot(c.phi_L, q)
     p[0] = c.x_10 + s[0] + c.L * ca - wL * sa
     p[1] = c.L * sa + wL * ca
-    return p
 
 
 @njit
 def ee_position(q, s, c):
-    return ee_position_into(q, s, c, np.empty(2))
+    out = np.empty(2)
+    ee_position_into(q, s, c, out)
+    return out
 
 
 @njit
@@ -284,12 +295,13 @@ def ee_velocity_into(q, qd, s, sd, c, v):
     ad = qd[0]
     v[0] = sd[0] + ad * (-c.L * sa - wL * ca) - wLd * sa
     v[1] = ad * (c.L * ca - wL * sa) + wLd * ca
-    return v
 
 
 @njit
 def ee_velocity(q, qd, s, sd, c):
-    return ee_velocity_into(q, qd, s, sd, c, np.empty(2))
+    out = np.empty(2)
+    ee_velocity_into(q, qd, s, sd, c, out)
+    return out
 
 
 @njit
@@ -318,7 +330,6 @@ def ee_position_jacobian_into(q, qd, c, Gq, Gvq):
         Gq[1, 2 + i] = ca * phi_L[i]
         Gvq[0, 2 + i] = -ad * ca * phi_L[i]
         Gvq[1, 2 + i] = -ad * sa * phi_L[i]
-    return Gq, Gvq
 
 
 @njit
@@ -327,12 +338,13 @@ def curvature_into(q, c, out):
     C_kappa = c.C_kappa
     for g in range(C_kappa.shape[0]):
         out[g] = _qe_dot(C_kappa[g], q)
-    return out
 
 
 @njit
 def curvature(q, c):
-    return curvature_into(q, c, np.empty(c.C_kappa.shape[0]))
+    out = np.empty(c.C_kappa.shape[0])
+    curvature_into(q, c, out)
+    return out
 
 
 @njit
@@ -345,12 +357,13 @@ def velocity_forces_on_drives_into(q, qd, c, fs):
     w1d = _qe_dot(c.S_phi, qd)
     fs[0] = ad * ad * (c.S_x * ca - w1 * sa) + 2.0 * ad * w1d * ca
     fs[1] = qd[1] * qd[1] * c.S_2 * np.cos(q[1])
-    return fs
 
 
 @njit
 def velocity_forces_on_drives(q, qd, c):
-    return velocity_forces_on_drives_into(q, qd, c, np.empty(2))
+    out = np.empty(2)
+    velocity_forces_on_drives_into(q, qd, c, out)
+    return out
 
 
 @njit
@@ -361,7 +374,6 @@ def drive_reaction_forces_from_terms(B, fs, qdd, sdd, lam, c, F):
     for i in range(qdd.shape[0]):
         F[0] -= B[i, 0] * qdd[i]
         F[1] -= B[i, 1] * qdd[i]
-    return F
 
 
 @njit
@@ -370,8 +382,10 @@ def drive_reaction_forces(q, qd, qdd, sdd, lam, c):
 
     From the rows of the extended system p = [s, q]: F = M_ss s'' - B^T q'' - f_s - c_s^T lambda.
     """
-    return drive_reaction_forces_from_terms(input_matrix(q, c), velocity_forces_on_drives(q, qd, c),
-                                            qdd, sdd, lam, c, np.empty(2))
+    F = np.empty(2)
+    drive_reaction_forces_from_terms(input_matrix(q, c), velocity_forces_on_drives(q, qd, c), qdd,
+                                     sdd, lam, c, F)
+    return F
 
 
 @njit

@@ -13,6 +13,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ._jit import njit
+from .linalg import symmetric_eigen_inplace
 from .params import ParameterError
 
 
@@ -67,14 +68,17 @@ def cholesky_into(A, L):
 
 
 @njit
-def repair_covariance(P, floor):
+def repair_covariance(P, floor, S, V, w):
     """Make P symmetric positive definite: symmetrise, clip eigenvalues below ``floor``.
 
+    S, V (n, n) and w (n,) are scratch (no allocation: this runs inside the estimator loop).
     Returns the number of eigenvalues that were clipped.
     """
     n = P.shape[0]
-    S = 0.5 * (P + P.T)
-    w, V = np.linalg.eigh(S)
+    for i in range(n):
+        for j in range(n):
+            S[i, j] = 0.5 * (P[i, j] + P[j, i])
+    symmetric_eigen_inplace(S, V, w)
     clipped = 0
     for i in range(n):
         if w[i] < floor:
@@ -99,7 +103,8 @@ def sigma_points_into(x, P, scale, L, X, floor):
     n = x.shape[0]
     repaired = 0
     if not cholesky_into(P, L):
-        repair_covariance(P, floor)
+        # X (2n+1, n) is free until the sigma points are written: scratch for the repair
+        repair_covariance(P, floor, X[:n], X[n:2 * n], X[2 * n])
         repaired = 1
         if not cholesky_into(P, L):
             for i in range(n):
@@ -125,7 +130,6 @@ def unscented_mean_into(X, Wm, mean):
         for i in range(X.shape[0]):
             acc += Wm[i] * X[i, j]
         mean[j] = acc
-    return mean
 
 
 @njit
@@ -142,4 +146,3 @@ def unscented_cov_into(X, mean_x, Y, mean_y, Wc, out):
             da = w * (X[i, a] - mean_x[a])
             for b in range(ny):
                 out[a, b] += da * (Y[i, b] - mean_y[b])
-    return out

@@ -14,7 +14,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from estimator_core._jit import njit
+from estimator_core._jit import njit_borrowing
 from estimator_core.analysis import locked_matrices, rest_state
 from estimator_core.kinematics import inverse_kinematics, rigid_angles
 from estimator_core.model import (
@@ -139,30 +139,42 @@ class MeasurementBatch(NamedTuple):
     kappa: np.ndarray
 
 
-@njit
-def emulate_batch(x, cmds, normals, uniforms, offset, out_left, out_val, sensor_p, h, n_sub,
-                  drive_mode, drive, c, newton_iter, tol):
-    """Integrate and measure len(cmds) samples; x is advanced in place.
+class EmulatorBatch(NamedTuple):
+    """Per-sample outputs of :func:`emulate_batch_into` (after each sample)."""
 
-    Returns per-sample arrays after each sample and the count of unconverged closures."""
+    q: np.ndarray  # (N, f)
+    qd: np.ndarray  # (N, f)
+    s: np.ndarray  # (N, 2)
+    sd: np.ndarray  # (N, 2)
+    sdd: np.ndarray  # (N, 2) drive acceleration at the start of the sample
+    force: np.ndarray  # (N, 2) F_mech at the start of the sample
+    ee: np.ndarray  # (N, 2)
+    ee_vel: np.ndarray  # (N, 2)
+    kappa: np.ndarray  # (N, n_gauges) true curvature
+    work: np.ndarray  # (N,) drive work so far
+    residual: np.ndarray  # (N,) constraint residual after closure
+    s_meas: np.ndarray  # (N, 2)
+    kappa_meas: np.ndarray  # (N, n_gauges)
+
+
+def allocate_emulator_batch(N: int, f: int, n_gauges: int) -> EmulatorBatch:
+    return EmulatorBatch(np.empty((N, f)), np.empty((N, f)), np.empty((N, 2)), np.empty((N, 2)),
+                         np.empty((N, 2)), np.empty((N, 2)), np.empty((N, 2)), np.empty((N, 2)),
+                         np.empty((N, n_gauges)), np.empty(N), np.empty(N), np.empty((N, 2)),
+                         np.empty((N, n_gauges)))
+
+
+@njit_borrowing
+def emulate_batch_into(x, cmds, normals, uniforms, offset, out_left, out_val, sensor_p, h,
+                       n_sub, drive_mode, drive, c, newton_iter, tol, w, Q, QD, S, SD, SDD, F,
+                       EE, EEV, K, W, R, SM, KM):
+    """Integrate and measure len(cmds) samples; x is advanced in place, w is the
+    :func:`~rig_emulator.kernels.make_workspace` scratch, the outputs (the fields of
+    :class:`EmulatorBatch`, preallocated) receive the state after each sample. Allocation-free
+    and without reference counting. Returns the count of unconverged closures."""
     N = cmds.shape[0]
     n = c.phi_J.shape[0]
     f = n + 2
-    ng = c.C_kappa.shape[0]
-    w = make_workspace(f)
-    Q = np.empty((N, f))
-    QD = np.empty((N, f))
-    S = np.empty((N, 2))
-    SD = np.empty((N, 2))
-    SDD = np.empty((N, 2))
-    F = np.empty((N, 2))
-    EE = np.empty((N, 2))
-    EEV = np.empty((N, 2))
-    K = np.empty((N, ng))
-    W = np.empty(N)
-    R = np.empty(N)
-    SM = np.empty((N, 2))
-    KM = np.empty((N, ng))
     bad = 0
     for k in range(N):
         rp, rv, _, ok = rk4_step(x, cmds[k], h, n_sub, drive_mode, drive, c, newton_iter, tol, w)
@@ -187,7 +199,7 @@ def emulate_batch(x, cmds, normals, uniforms, offset, out_left, out_val, sensor_
         R[k] = max(rp, rv)
         sensor_sample_into(s, K[k], offset, out_left, out_val, normals[k], uniforms[k],
                            sensor_p, SM[k], KM[k])
-    return Q, QD, S, SD, SDD, F, EE, EEV, K, W, R, SM, KM, bad
+    return bad
 
 
 def stable_substeps(basis: ModalBasis, T: float, limit: float = 2.5) -> int:
@@ -227,6 +239,7 @@ class RigEmulator:
         self._offset = self._noise.initial_offsets(ng, sp.offset_initial)
         self._out_left = np.zeros(ng, dtype=np.int64)
         self._out_val = np.zeros(ng)
+        self._work = make_workspace(self.f)
         self.reset_at_rest(np.asarray(inverse_kinematics(config.rig, ee_start), dtype=float))
 
     # -- state ---------------------------------------------------------------------------
@@ -311,10 +324,12 @@ class RigEmulator:
         normals, uniforms = self._noise.take(N)
         cfg = self.config
         x = self._x.copy()
-        (Q, QD, S, SD, SDD, F, EE, EEV, K, W, R, SM, KM, bad) = emulate_batch(
+        out = allocate_emulator_batch(N, self.c.phi_J.shape[0] + 2, self.c.C_kappa.shape[0])
+        bad = emulate_batch_into(
             x, cmds, normals, uniforms, self._offset, self._out_left, self._out_val,
             self._sensor_p, self.T / self.substeps, self.substeps, self._drive_mode, self._drive,
-            self.c, cfg.newton_iterations, cfg.closure_tolerance)
+            self.c, cfg.newton_iterations, cfg.closure_tolerance, self._work, *out)
+        Q, QD, S, SD, SDD, F, EE, EEV, K, W, R, SM, KM = out
         t = (self._k + 1 + np.arange(N)) * self.T
         self._x = x
         self._k += N

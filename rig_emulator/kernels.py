@@ -13,8 +13,9 @@ Drive models (``drive_mode``):
    stay continuous states of the integration.
 
 The hot loop allocates nothing per sample: every kernel writes into the work arrays of
-:func:`make_workspace`, allocated once per batch (an allocation costs about as much as a
-whole constraint evaluation at these sizes).
+:func:`make_workspace`, allocated once per emulator (an allocation costs about as much as a
+whole constraint evaluation at these sizes). The batch entry point runs without reference
+counting (:func:`estimator_core._jit.njit_borrowing`), so no kernel here returns an array.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import numpy as np
 from estimator_core._jit import njit
 from estimator_core.linalg import solve_linear_inplace
 from estimator_core.model import (
-    close_constraints,
+    close_constraints_inplace,
     constraint_jacobian_into,
     constraint_velocity_residual_into,
     constraint_velocity_terms_into,
@@ -35,7 +36,7 @@ from estimator_core.model import (
     force_vector_into,
     input_matrix_into,
     solve_mass_columns_into,
-    tangent_basis,
+    tangent_basis_into,
     velocity_forces_on_drives_into,
 )
 
@@ -65,6 +66,10 @@ class Workspace(NamedTuple):
     r2: np.ndarray  # (2,) residual scratch
     sdd0: np.ndarray  # (2,) s'' at the start of the last sample
     F0: np.ndarray  # (2,) F_mech at the start of the last sample
+    Ct: np.ndarray  # (f, 2) closure: QR work of C^T
+    Qf: np.ndarray  # (f, f) [Q_c J_c]
+    Rq: np.ndarray  # (2, 2) R_c
+    vf: np.ndarray  # (f,)
 
 
 @njit
@@ -74,7 +79,8 @@ def make_workspace(f):
                      np.zeros((f, 4)), np.zeros((f, 4)), np.zeros(2), np.zeros((4, 4)),
                      np.zeros(4), np.zeros(f), np.zeros(2), np.zeros(2), np.zeros(2),
                      np.zeros(nx), np.zeros(nx), np.zeros(nx), np.zeros(nx), np.zeros(nx),
-                     np.zeros(2), np.zeros(2), np.zeros(2))
+                     np.zeros(2), np.zeros(2), np.zeros(2), np.zeros((f, 2)), np.zeros((f, f)),
+                     np.zeros((2, 2)), np.zeros(f))
 
 
 @njit
@@ -84,7 +90,6 @@ def _tracking_acceleration(tau, x, f, cmd, omega, zeta, out):
         sd_cmd = cmd[1, i] + cmd[2, i] * tau
         out[i] = (omega * omega * (s_cmd - x[2 * f + i])
                   + 2.0 * zeta * omega * (sd_cmd - x[2 * f + 2 + i]) + cmd[2, i])
-    return out
 
 
 @njit
@@ -99,18 +104,24 @@ def rig_rhs(x, tau, cmd, drive_mode, drive, c, w, xd):
     f = n + 2
     q = x[:f]
     qd = x[f:2 * f]
-    C = constraint_jacobian_into(q, c, w.C)
-    B = input_matrix_into(q, c, w.B)
-    g = constraint_velocity_terms_into(q, qd, c, w.g)
-    fv = force_vector_into(q, qd, c, w.fv)
-    fs = velocity_forces_on_drives_into(q, qd, c, w.fs)
+    C = w.C
+    constraint_jacobian_into(q, c, C)
+    B = w.B
+    input_matrix_into(q, c, B)
+    g = w.g
+    constraint_velocity_terms_into(q, qd, c, g)
+    fv = w.fv
+    force_vector_into(q, qd, c, fv)
+    fs = w.fs
+    velocity_forces_on_drives_into(q, qd, c, fs)
     R = w.R
     for i in range(f):
         R[i, 0] = fv[i]
         R[i, 1] = B[i, 0]
         R[i, 2] = C[0, i]
         R[i, 3] = C[1, i]
-    Y = solve_mass_columns_into(q, R, c, w.Y)
+    Y = w.Y
+    solve_mass_columns_into(q, R, c, Y)
     # M^{-1} B[:, 1] has the single entry B[1, 1] / I_2 (the short link is decoupled)
     as1 = B[1, 1] / c.I_2
     cas00 = 1.0  # C A_s + c_s, c_s = [[1, -1], [0, 0]]
@@ -135,7 +146,8 @@ def rig_rhs(x, tau, cmd, drive_mode, drive, c, w, xd):
     sdd = w.sdd
     lam = w.lam
     if drive_mode == SERVO:
-        a = _tracking_acceleration(tau, x, f, cmd, drive[0], drive[1], w.b)
+        a = w.b
+        _tracking_acceleration(tau, x, f, cmd, drive[0], drive[1], a)
         m_s = drive[2]
         bas00 = 0.0
         bas10 = 0.0
@@ -197,7 +209,8 @@ def rig_rhs(x, tau, cmd, drive_mode, drive, c, w, xd):
     for i in range(f):
         qdd[i] = Y[i, 0] + Y[i, 1] * sdd[0] + Y[i, 2] * lam[0] + Y[i, 3] * lam[1]
     qdd[1] += as1 * sdd[1]
-    F = drive_reaction_forces_from_terms(B, fs, qdd, sdd, lam, c, w.F)
+    F = w.F
+    drive_reaction_forces_from_terms(B, fs, qdd, sdd, lam, c, F)
     for i in range(f):
         xd[i] = qd[i]
         xd[f + i] = qdd[i]
@@ -206,7 +219,6 @@ def rig_rhs(x, tau, cmd, drive_mode, drive, c, w, xd):
     xd[2 * f + 2] = sdd[0]
     xd[2 * f + 3] = sdd[1]
     xd[2 * f + 4] = F[0] * x[2 * f + 2] + F[1] * x[2 * f + 3]
-    return xd
 
 
 @njit
@@ -244,15 +256,14 @@ def rk4_step(x, cmd, h, n_sub, drive_mode, drive, c, newton_iter, tol, w):
     qd = x[f:2 * f]
     s = x[2 * f:2 * f + 2]
     sd = x[2 * f + 2:2 * f + 4]
-    r = constraints_into(q, s, c, w.r2)
+    r = w.r2
+    constraints_into(q, s, c, r)
     rp = max(abs(r[0]), abs(r[1]))
-    r = constraint_velocity_residual_into(q, qd, sd, c, w.r2)
+    constraint_velocity_residual_into(q, qd, sd, c, r)
     rv = max(abs(r[0]), abs(r[1]))
     if rp <= tol and rv <= tol:
         return rp, rv, 0, True
-    Qc, _, Rc = tangent_basis(q, c)
-    q2, qd2, it, rp, rv, ok = close_constraints(q, qd, s, sd, Qc, Rc, c, newton_iter, tol)
-    for i in range(f):
-        x[i] = q2[i]
-        x[f + i] = qd2[i]
+    tangent_basis_into(q, c, w.Ct, w.Qf, w.Rq, w.vf)
+    it, rp, rv, ok = close_constraints_inplace(q, qd, s, sd, w.Qf[:, :2], w.Rq, c, newton_iter,
+                                               tol, w.r2)
     return rp, rv, it, ok

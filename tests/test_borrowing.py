@@ -1,0 +1,114 @@
+"""The reference-count-free entry points (``njit_borrowing``) are safe only if nothing they
+call returns an array.
+
+Numba compiles one machine-code version per function and signature, with the flags of the first
+caller; a kernel first compiled below a borrowing entry point has no reference counting. If such
+a kernel returned an array to an ordinary (reference-counted) caller, that caller would release a
+reference it never got (a double free: this crashed ``flexrig bench`` once). So every kernel
+reachable from a borrowing entry point writes into arrays it is given and returns scalars only.
+This test finds the reachable kernels from the source and checks the return types numba
+inferred for them after a real run.
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+PACKAGES = ("estimator_core", "rig_emulator")
+
+
+def _kernels() -> dict[str, tuple[str, ast.FunctionDef, bool]]:
+    """name -> (module, definition, is a borrowing entry point) of every njit kernel."""
+    found = {}
+    for pkg in PACKAGES:
+        for path in sorted((ROOT / pkg).glob("*.py")):
+            tree = ast.parse(path.read_text())
+            for node in tree.body:
+                if not isinstance(node, ast.FunctionDef):
+                    continue
+                decos = [ast.unparse(d) for d in node.decorator_list]
+                if any("njit" in d for d in decos):
+                    assert node.name not in found, f"kernel name {node.name} is not unique"
+                    found[node.name] = (f"{pkg}.{path.stem}", node,
+                                        any("njit_borrowing" in d for d in decos))
+    return found
+
+
+def _reachable(kernels) -> set[str]:
+    stack = [n for n, (_, _, entry) in kernels.items() if entry]
+    seen: set[str] = set()
+    while stack:
+        name = stack.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        for node in ast.walk(kernels[name][1]):
+            if (isinstance(node, ast.Call) and isinstance(node.func, ast.Name)
+                    and node.func.id in kernels):
+                stack.append(node.func.id)
+    return seen
+
+
+def test_reachable_set_covers_the_hot_paths():
+    kernels = _kernels()
+    reach = _reachable(kernels)
+    entries = {n for n, (_, _, e) in kernels.items() if e}
+    assert {"estimator_run_into", "emulate_batch_into"} <= entries
+    for name in ("dae_ukf_step", "minimal_rhs_rows", "mass_matrix_into", "rk4_step",
+                 "rig_rhs", "singer_ukf_step", "close_constraints_inplace"):
+        assert name in reach, name
+    # allocating convenience wrappers are not reachable
+    for name in ("mass_matrix", "tangent_basis", "close_constraints", "solve_linear"):
+        assert name not in reach, name
+
+
+_PROBE = """
+import importlib, json, sys
+import numpy as np
+from numba import types
+from estimator_core.estimator import Estimator
+from rig_emulator.bench import default_line_run, estimator_parameters
+
+run = default_line_run()  # compiles the emulator's entry point
+est = Estimator(run.config.rig, estimator_parameters(1))
+est.reset(run.s_meas[0])
+assert np.isfinite(est.run(run.s_meas[1:50], run.kappa_meas[1:50]).ee).all()
+
+def holds_array(ty):
+    if isinstance(ty, types.Array):
+        return True
+    return isinstance(ty, types.BaseTuple) and any(holds_array(t) for t in ty.types)
+
+out = {}
+for module, name in json.loads(sys.argv[1]):
+    disp = getattr(importlib.import_module(module), name)
+    out[name] = [str(c.signature.return_type) for c in disp.overloads.values()
+                 if holds_array(c.signature.return_type)] + ([] if disp.overloads else [None])
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.skipif(os.environ.get("NUMBA_DISABLE_JIT") == "1", reason="needs compiled code")
+def test_kernels_below_borrowing_entries_return_no_arrays(tmp_path):
+    # a fresh numba cache, so that every kernel is compiled (cached entry points would carry
+    # their callees' code without compiling, and hence without typing, them)
+    kernels = _kernels()
+    reach = sorted(_reachable(kernels))
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
+    proc = subprocess.run([sys.executable, "-c", _PROBE,
+                           json.dumps([[kernels[n][0], n] for n in reach])],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    never_compiled = sorted(n for n, r in result.items() if None in r)
+    offenders = {n: r for n, r in result.items() if r and None not in r}
+    assert len(never_compiled) <= 2, f"reachable kernels the run never compiled: {never_compiled}"
+    assert not offenders, f"kernels below a borrowing entry point return arrays: {offenders}"
