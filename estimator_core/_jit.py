@@ -5,7 +5,48 @@ own switch) runs the very same source uncompiled; every dispatcher also keeps th
 function as ``.py_func``, which the tests use to check compiled against uncompiled results.
 """
 
+import hashlib
+import os
+import shutil
+from pathlib import Path
+
+import numba
 from numba import njit as _numba_njit
+
+_PACKAGES = ("estimator_core", "rig_emulator")
+
+
+def _kernel_source_hash() -> str:
+    """Hash of every module that holds kernels. Numba's cache checks only the source file of
+    the function it caches, so an edited callee in another module would leave its callers'
+    cached machine code stale; keying the cache directory by all kernel sources avoids that."""
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for pkg in _PACKAGES:
+        for path in sorted((root / pkg).glob("*.py")):
+            h.update(path.name.encode())
+            h.update(path.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _configure_cache() -> None:
+    """Cache under $NUMBA_CACHE_DIR (or .numba_cache/ beside the packages)/<source hash>;
+    sibling directories of older sources are removed."""
+    root = Path(__file__).resolve().parents[1]
+    base = Path(os.environ.get("NUMBA_CACHE_DIR") or root / ".numba_cache")
+    target = base / _kernel_source_hash()
+    try:
+        target.mkdir(parents=True, exist_ok=True)
+        if base == root / ".numba_cache":
+            for old in base.iterdir():
+                if old.is_dir() and old != target:
+                    shutil.rmtree(old, ignore_errors=True)
+    except OSError:
+        return  # read-only tree: numba falls back to its own locations
+    numba.config.CACHE_DIR = str(target)
+
+
+_configure_cache()
 
 
 def njit(func=None, **options):

@@ -70,12 +70,13 @@ class DaeUkfParameters:
     integrator: str | None = None  # None: 'euler' for 1 mode (paper), 'rk4' else
     # process noise spectral densities, per elastic coordinate (mass-normalised modes)
     q_position: float = 1e-8  # (xi) [kg^1/2 m]^2 / s
-    q_velocity: float = 3e-4  # (xi') [kg^1/2 m / s]^2 / s
+    q_velocity: float | None = None  # (xi') [kg^1/2 m / s]^2 / s; None: 3e-4 for `pinned`,
+    # 1e-2 for `clamped` (a few cantilever modes leave a larger model error, see README)
     q_offset: float = 1e-5  # (b) (1/m)^2 / s: offset random walk, 10x the sensor's (see README)
     sigma_kappa: float = 1e-3  # 1/m, gauge white noise
     sigma_unmodelled: float = 0.0  # 1/m, curvature of modes the model lacks (added to R)
-    static_correction: bool | None = None  # left-out modes' quasi-static curvature in (10);
-    # None: on for `pinned`, off for `clamped` (see README)
+    static_correction: bool = True  # left-out modes' quasi-static curvature in (10) and tip
+    # deflection in the end-effector estimate (see README)
     gate: float = 5.0  # per-gauge |innovation| / sqrt(S_gg) above which a reading is rejected
     P0_position: float = 1e-5  # initial std of xi
     P0_velocity: float = 1e-4  # initial std of xi'
@@ -103,7 +104,12 @@ class DaeUkfParameters:
             if not g or len(set(g)) != len(g) or any(
                     not isinstance(i, int) or i < 0 for i in g):
                 raise ParameterError(f"gauges must be distinct gauge indices >= 0, got {g!r}")
-        for name in ("q_position", "q_velocity", "q_offset", "sigma_kappa", "gate",
+        if self.q_velocity is not None:
+            v = self.q_velocity
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ParameterError(f"DaeUkfParameters.q_velocity must be finite and > 0 "
+                                     f"(or None for the family's default), got {v!r}")
+        for name in ("q_position", "q_offset", "sigma_kappa", "gate",
                      "P0_position", "P0_velocity", "P0_offset", "newton_tolerance", "T",
                      "covariance_floor"):
             v = getattr(self, name)
@@ -124,9 +130,13 @@ class DaeUkfParameters:
 
     @property
     def used_static_correction(self) -> bool:
-        if self.static_correction is not None:
-            return bool(self.static_correction)
-        return self.family == "pinned"
+        return bool(self.static_correction)
+
+    @property
+    def used_q_velocity(self) -> float:
+        if self.q_velocity is not None:
+            return float(self.q_velocity)
+        return 3e-4 if self.family == "pinned" else 1e-2
 
     @property
     def used_integrator(self) -> str:
@@ -141,7 +151,7 @@ class DaeUkfParameters:
     def process_noise(self) -> np.ndarray:
         m, nb = self.n_modes, len(self.used_gauges)
         return np.diag(np.concatenate([np.full(m, self.q_position * self.T),
-                                       np.full(m, self.q_velocity * self.T),
+                                       np.full(m, self.used_q_velocity * self.T),
                                        np.full(nb, self.q_offset * self.T)]))
 
     def measurement_noise(self) -> np.ndarray:
@@ -207,6 +217,7 @@ class RhsWork(NamedTuple):
     u_sm: np.ndarray  # (m,) Ainv J[0, :] (Sherman-Morrison vector)
     ref: np.ndarray  # (2,) [M[0,0] at q_hat, J[0,:] . u_sm]
     d: np.ndarray  # (n_gauges,) quasi-static curvature of the left-out modes
+    d_tip: np.ndarray  # (1,) their quasi-static tip deflection along e_2
     qdd: np.ndarray  # (f,) q'' at the expansion point
     zdot: np.ndarray  # (2m,)
     Z0: np.ndarray  # (1, 2m) zero row (expansion point)
@@ -262,7 +273,8 @@ def make_work(f, nb, ng):
     rw = RhsWork(np.zeros((f, f)), np.zeros((f, 2)), np.zeros(f), np.zeros(2), np.zeros(f),
                  np.zeros(f), np.zeros((f, m)), np.zeros((m, m)), np.zeros(m), np.zeros(f),
                  np.zeros(f), np.zeros((m, m)), np.zeros(m), np.zeros(2), np.zeros(ng),
-                 np.zeros(f), np.zeros(2 * m), np.zeros((1, 2 * m)), np.zeros((1, 2 * m)))
+                 np.zeros(1), np.zeros(f), np.zeros(2 * m), np.zeros((1, 2 * m)),
+                 np.zeros((1, 2 * m)))
     sw = StageWork(np.zeros((ns, 2 * m)), np.zeros((ns, 2 * m)), np.zeros((ns, 2 * m)),
                    np.zeros((ns, 2 * m)), np.zeros((ns, 2 * m)))
     return UkfWork(rw, sw, np.zeros((N, N)), np.zeros((ns, N)), np.zeros((ns, N)), np.zeros(N),
@@ -383,7 +395,8 @@ def minimal_rhs_rows(Z, active, xhat, Jc, Qc, Rc, sdd, c, w, OUT):
 def residual_mode_curvature(x, Jc, Qc, Rc, sdd, c, w, use):
     """Quasi-static curvature the left-out modes put into each gauge at the expansion point,
     from the residual flexibility of the FE beam (mode-acceleration method), into w.d:
-    kr_s sin(alpha_1) s_1'' - kr_a alpha_1'' + kr_J (e_2 . lambda). Zero if ``use`` is False.
+    kr_s sin(alpha_1) s_1'' - kr_a alpha_1'' + kr_J (e_2 . lambda); the same loads' tip
+    deflection along e_2 into w.d_tip. Zero if ``use`` is False.
     """
     w_B = w.B
     w_M = w.M
@@ -396,6 +409,7 @@ def residual_mode_curvature(x, Jc, Qc, Rc, sdd, c, w, use):
     if not use:
         for g in range(ng):
             w_d[g] = 0.0
+        w.d_tip[0] = 0.0
         return
     f = Jc.shape[0]
     m = Jc.shape[1]
@@ -425,6 +439,8 @@ def residual_mode_curvature(x, Jc, Qc, Rc, sdd, c, w, use):
     e2lam = -sa * lam0 + ca * lam1
     for g in range(ng):
         w_d[g] = c.kr_s[g] * sa * sdd[0] - c.kr_a[g] * w_qdd[0] + c.kr_J[g] * e2lam
+    kt = c.kr_tip
+    w.d_tip[0] = kt[0] * sa * sdd[0] - kt[1] * w_qdd[0] + kt[2] * e2lam
     return
 
 
@@ -688,7 +704,9 @@ def dae_ukf_step(x, P, b, J_prev, sdd_prev, s_k, sd_k, y, c, t, w):
 @njit
 def ee_estimate_into(x, P, s, sd, Ps, c, Jc_q, w, out_p, out_v, cov):  # w: UkfWork
     """End-effector position and velocity of the estimate and their 4x4 covariance
-    G_z P_zz G_z^T + G_s P_s G_s^T ([px, py, vx, vy]).
+    G_z P_zz G_z^T + G_s P_s G_s^T ([px, py, vx, vy]). The position includes the left-out
+    modes' quasi-static tip deflection of the step (w.rw.d_tip, see
+    :func:`residual_mode_curvature`).
 
     Ps (2, 3, 3): actuator-filter covariances; Jc_q: tangent basis of x (f, m).
     """
@@ -700,6 +718,10 @@ def ee_estimate_into(x, P, s, sd, Ps, c, Jc_q, w, out_p, out_v, cov):  # w: UkfW
     qd = x[f:]
     ee_position_into(q, s, c, out_p)
     ee_velocity_into(q, qd, s, sd, c, out_v)
+    # quasi-static tip deflection of the left-out modes (zero without the static correction)
+    d_tip = w.rw.d_tip[0]
+    out_p[0] -= np.sin(q[0]) * d_tip
+    out_p[1] += np.cos(q[0]) * d_tip
     Gq = w_Gq
     Gvq = w_Gvq
     ee_position_jacobian_into(q, qd, c, Gq, Gvq)

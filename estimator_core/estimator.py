@@ -103,30 +103,39 @@ def estimator_step(xa, Pa, x, P, b, J, sdd_prev, s_meas, kappa_meas, am, aw, c, 
     return health
 
 
-@njit_borrowing
-def estimator_run_into(xa, Pa, x, P, b, J, sdd_prev, S_meas, K_meas, am, aw, c, t, w, counts,
-                       EE, EEV, COV, KAP, OFF, DRV, Q, QD, RES, IT, NIS, ACC):
-    """Run the estimator over N samples (S_meas (N, 2), K_meas (N, n_gauges)) into the
-    preallocated outputs of :class:`EstimatorBatch` (same order). Allocation-free, without
-    reference counting (see :func:`~estimator_core._jit.njit_borrowing`)."""
-    N = S_meas.shape[0]
+@njit
+def estimator_sample_into(k, xa, Pa, x, P, b, J, sdd_prev, s_meas, kappa_meas, am, aw, c, t, w,
+                          counts, out):
+    """:func:`estimator_step` on one sample, recorded in row k of ``out``
+    (an :class:`EstimatorBatch`). Returns the step's health tuple."""
     f = J.shape[0]
     nb = b.shape[0]
-    for k in range(N):
-        h = estimator_step(xa, Pa, x, P, b, J, sdd_prev, S_meas[k], K_meas[k], am, aw, c, t,
-                           w, EE[k], EEV[k], COV[k], KAP[k], counts)
-        for i in range(nb):
-            OFF[k, i] = b[i]
-        for d in range(2):
-            for j in range(3):
-                DRV[k, d, j] = xa[d, j]
-        for i in range(f):
-            Q[k, i] = x[i]
-            QD[k, i] = x[f + i]
-        RES[k] = max(h[0], h[1])
-        IT[k] = h[2]
-        NIS[k] = h[4]
-        ACC[k] = h[5]
+    h = estimator_step(xa, Pa, x, P, b, J, sdd_prev, s_meas, kappa_meas, am, aw, c, t, w,
+                       out.ee[k], out.ee_vel[k], out.ee_cov[k], out.kappa[k], counts)
+    for i in range(nb):
+        out.offset[k, i] = b[i]
+    for d in range(2):
+        for j in range(3):
+            out.drives[k, d, j] = xa[d, j]
+    for i in range(f):
+        out.q[k, i] = x[i]
+        out.qd[k, i] = x[f + i]
+    out.residual[k] = max(h[0], h[1])
+    out.newton_iterations[k] = h[2]
+    out.nis[k] = h[4]
+    out.n_accepted[k] = h[5]
+    return h
+
+
+@njit_borrowing
+def estimator_run_into(xa, Pa, x, P, b, J, sdd_prev, S_meas, K_meas, am, aw, c, t, w, counts,
+                       out):
+    """Run the estimator over N samples (S_meas (N, 2), K_meas (N, n_gauges)) into the
+    preallocated :class:`EstimatorBatch` ``out``. Allocation-free, without reference counting
+    (see :func:`~estimator_core._jit.njit_borrowing`)."""
+    for k in range(S_meas.shape[0]):
+        estimator_sample_into(k, xa, Pa, x, P, b, J, sdd_prev, S_meas[k], K_meas[k], am, aw, c,
+                              t, w, counts, out)
 
 
 def allocate_batch(N: int, f: int, n_gauges: int, n_used: int) -> EstimatorBatch:
@@ -186,6 +195,8 @@ class Estimator:
         self.counts[:] = 0
         self._initialised = True
         w = self._w
+        w.rw.d[:] = 0.0  # no left-out-mode correction before the first step
+        w.rw.d_tip[:] = 0.0
         tangent_basis_into(q, self.c, w.Ct, w.Qf, w.Rc, w.vf)
         ee, ev, cov = np.empty(2), np.empty(2), np.empty((4, 4))
         ee_estimate_into(self.x, self.P, s0, np.zeros(2), self.Pa[:, :2, :2], self.c, self.J, w,
@@ -222,7 +233,7 @@ class Estimator:
         out = allocate_batch(S.shape[0], self.f, K.shape[1], self.n_used)
         estimator_run_into(self.xa, self.Pa, self.x, self.P, self.b, self.J, self.sdd_prev,
                            S, K, self._am, self._aw, self.c, self.tuning, self._w, self.counts,
-                           *out)
+                           out)
         return out
 
     @property

@@ -136,12 +136,13 @@ class FilterpyEstimator:
         qe = self.q_hat[2:] + self.Jc[2:] @ z[:m]
         return self.C_out @ qe + z[2 * m:] + self.d[self.gauges]
 
-    def residual_mode_curvature(self) -> np.ndarray:
-        """Quasi-static curvature of the left-out modes at the expansion point (all gauges)."""
+    def residual_mode_curvature(self) -> tuple[np.ndarray, float]:
+        """Quasi-static curvature of the left-out modes at the expansion point (all gauges) and
+        their tip deflection along e_2."""
         c = self.c
         ng = c.C_kappa.shape[0]
         if not self.static_correction:
-            return np.zeros(ng)
+            return np.zeros(ng), 0.0
         m, J, sdd = self.m, self.Jc, self.sdd
         q, qd = self.q_hat, self.qd_hat
         M = mass_matrix(q, c)
@@ -155,7 +156,8 @@ class FilterpyEstimator:
         lam = np.linalg.solve(self.Rc, self.Qc.T @ (M @ qdd - fv - B @ sdd))
         sa, ca = np.sin(q[0]), np.cos(q[0])
         e2lam = -sa * lam[0] + ca * lam[1]
-        return c.kr_s * sa * sdd[0] - c.kr_a * qdd[0] + c.kr_J * e2lam
+        loads = np.array([sa * sdd[0], -qdd[0], e2lam])
+        return c.kr_s * loads[0] + c.kr_a * loads[1] + c.kr_J * loads[2], float(c.kr_tip @ loads)
 
     # ------------------------------------------------------------------ state
 
@@ -200,7 +202,7 @@ class FilterpyEstimator:
         T2[m:2 * m, m:2 * m] = Tj
         self.Qc, self.Jc, self.Rc = Qc, Jc, Rc
         self.sdd = self.sdd_prev
-        self.d = self.residual_mode_curvature()
+        self.d, self.d_tip = self.residual_mode_curvature()
         ukf = self.ukf
         ukf.x = np.concatenate([np.zeros(2 * m), self.b])
         ukf.P = T2 @ self.P @ T2.T
@@ -232,7 +234,8 @@ class FilterpyEstimator:
         self.q_hat, self.qd_hat = q, qd
         self.J_prev = Jc
         self.sdd_prev = sdd_k
-        return ee_position(q, s_k, self.c)
+        e2 = np.array([-np.sin(q[0]), np.cos(q[0])])
+        return ee_position(q, s_k, self.c) + self.d_tip * e2
 
     def run(self, S_meas: np.ndarray, K_meas: np.ndarray) -> np.ndarray:
         """End-effector estimates (N, 2) over N samples (N calls of :meth:`step`)."""

@@ -65,6 +65,8 @@ class ModelConstants(NamedTuple):
     kr_s: np.ndarray  # (n_gauges,) C_kappa,FE F_r (load of a uniform e_2 acceleration)
     kr_a: np.ndarray  # (n_gauges,) C_kappa,FE F_r (load of an angular acceleration)
     kr_J: np.ndarray  # (n_gauges,) C_kappa,FE F_r (unit force at the joint along e_2)
+    # the same three loads' quasi-static deflection of the tip (end-effector) along e_2:
+    kr_tip: np.ndarray  # (3,) [s-load, angular load, joint force], phi_FE(L) F_r (...)
 
 
 def _normalise_signs(Phi: np.ndarray) -> np.ndarray:
@@ -164,6 +166,8 @@ def modal_basis(rig: RigParameters, family: str = "pinned", n_modes: int = 1,
     kr_s = C_fe @ F_r @ (beam.M_translational @ ones_w)
     kr_a = C_fe @ F_r @ (beam.M @ rot)
     kr_J = C_fe @ F_r @ e_J
+    tip_fe = beam.field_matrix([rig.L], 0)[0]
+    kr_tip = tip_fe @ F_r @ np.column_stack([beam.M_translational @ ones_w, beam.M @ rot, e_J])
     consts = ModelConstants(
         x_10=float(rig.x_10), x_20=float(rig.x_20), l_J=float(rig.l_J), l_2=float(rig.l_2),
         L=float(rig.L), m_long=float(m), S_x=float(S_x), J_xx=float(J_xx), J_E=float(rig.J_E),
@@ -181,7 +185,7 @@ def modal_basis(rig: RigParameters, family: str = "pinned", n_modes: int = 1,
         m_aa_rigid_schur=float(J_xx + rig.J_E - (l_w @ Phi + rig.J_E * tip_slope[0])
                                @ np.linalg.solve(sym(M_ee), l_w @ Phi + rig.J_E * tip_slope[0])),
         kr_s=np.ascontiguousarray(kr_s), kr_a=np.ascontiguousarray(kr_a),
-        kr_J=np.ascontiguousarray(kr_J),
+        kr_J=np.ascontiguousarray(kr_J), kr_tip=np.ascontiguousarray(kr_tip),
     )
     return ModalBasis(rig=rig, family=family, n_modes=n_modes, Phi=Phi, family_omegas=omegas,
                       omega_1_locked=float(omega_1), beta=float(beta), beam=beam,

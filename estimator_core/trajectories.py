@@ -4,6 +4,11 @@ Every motion uses the rest-to-rest C^3 profile p(tau) = 35 tau^4 - 84 tau^5 + 70
 (velocity, acceleration and jerk vanish at both ends), framed by holds at the start and end
 pose.  :func:`feedforward` maps a trajectory through the rigid inverse kinematics to the drive
 references s_d, s_d', s_d'' on the sample grid t_k = k T and checks the drive limits.
+
+A trajectory is a sequence of motion ``segments`` (start time, duration); within segment i a
+scalar profile (p, p', p'') from ``_profile`` is mapped to the EE position, velocity and
+acceleration by ``_geometry(i, p, p', p'')``.  Input shaping (:mod:`estimator_core.shaping`)
+replaces only the profile and reuses the geometry.
 """
 
 from __future__ import annotations
@@ -109,7 +114,11 @@ def _path_parameter(p: ArrayLike) -> tuple[Array, bool]:
 
 
 class _Timed:
-    """Shared timing of a motion framed by holds (needs duration, hold_before, hold_after)."""
+    """Shared timing and sampling of a motion framed by holds.
+
+    Subclasses provide ``duration``, ``hold_before``, ``hold_after`` and ``_geometry``; a motion
+    with several rest-to-rest segments also overrides ``segments``.
+    """
 
     @property
     def total_duration(self) -> float:
@@ -126,6 +135,11 @@ class _Timed:
         """Time the motion ends [s]."""
         return self.hold_before + self.duration  # type: ignore[attr-defined]
 
+    @property
+    def segments(self) -> tuple[tuple[float, float], ...]:
+        """Motion segments as (absolute start time [s], duration [s]); p runs 0 -> 1 in each."""
+        return ((self.motion_start, self.duration),)  # type: ignore[attr-defined]
+
     def _times(self, t: ArrayLike) -> Array:
         arr = np.atleast_1d(np.asarray(t, dtype=float))
         if arr.ndim != 1 or not np.isfinite(arr).all():
@@ -133,12 +147,46 @@ class _Timed:
                                   f"shape {arr.shape}")
         return arr
 
+    def _segment_table(self) -> tuple[Array, Array]:
+        """Segment start times and durations as arrays (n_segments,)."""
+        table = np.array(self.segments, dtype=float).reshape(-1, 2)
+        return table[:, 0], table[:, 1]
+
+    def _profile(self, seg: NDArray[np.intp], t_local: Array) -> tuple[Array, Array, Array]:
+        """(p, dp/dt, d2p/dt2) at time t_local since the start of segment seg (both (N,))."""
+        p, pd, pdd, _ = rest_to_rest(t_local, self._segment_table()[1][seg])
+        return p, pd, pdd
+
+    def _geometry(self, seg: NDArray[np.intp], p: Array, pd: Array,
+                  pdd: Array) -> tuple[Array, Array, Array]:
+        """EE position, velocity, acceleration (N, 2) for profile values (N,) in segment seg."""
+        raise NotImplementedError
+
+    def sample(self, t: ArrayLike) -> tuple[Array, Array, Array]:
+        """EE position, velocity, acceleration (N, 2) at times t (N,)."""
+        t = self._times(t)
+        starts, durs = self._segment_table()
+        seg = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, len(durs) - 1)
+        return self._geometry(seg, *self._profile(seg, t - starts[seg]))
+
 
 class Trajectory(Protocol):
     """Interface of the EE trajectories below."""
 
     @property
     def total_duration(self) -> float: ...
+
+    @property
+    def motion_start(self) -> float: ...
+
+    @property
+    def motion_end(self) -> float: ...
+
+    @property
+    def start_point(self) -> Array: ...
+
+    @property
+    def end_point(self) -> Array: ...
 
     def path_point(self, p: ArrayLike) -> Array: ...
 
@@ -184,10 +232,8 @@ class LineTrajectory(_Timed):
         pts = self.start_point + q[:, None] * (self.end_point - self.start_point)
         return pts[0] if scalar else pts
 
-    def sample(self, t: ArrayLike) -> tuple[Array, Array, Array]:
-        """EE position, velocity, acceleration (N, 2) at times t (N,)."""
-        t = self._times(t)
-        p, pd, pdd, _ = rest_to_rest(t - self.motion_start, self.duration)
+    def _geometry(self, seg: NDArray[np.intp], p: Array, pd: Array,
+                  pdd: Array) -> tuple[Array, Array, Array]:
         delta = self.end_point - self.start_point
         return (self.start_point + p[:, None] * delta, pd[:, None] * delta,
                 pdd[:, None] * delta)
@@ -232,10 +278,8 @@ class CircleTrajectory(_Timed):
         pts = self._point(self.start_angle + 2.0 * math.pi * self.turns * q)
         return pts[0] if scalar else pts
 
-    def sample(self, t: ArrayLike) -> tuple[Array, Array, Array]:
-        """EE position, velocity, acceleration (N, 2) at times t (N,)."""
-        t = self._times(t)
-        p, pd, pdd, _ = rest_to_rest(t - self.motion_start, self.duration)
+    def _geometry(self, seg: NDArray[np.intp], p: Array, pd: Array,
+                  pdd: Array) -> tuple[Array, Array, Array]:
         sweep = 2.0 * math.pi * self.turns
         theta, w, wd = self.start_angle + sweep * p, sweep * pd, sweep * pdd
         radial = np.column_stack((np.cos(theta), np.sin(theta)))
@@ -294,19 +338,21 @@ class PointToPointTrajectory(_Timed):
         """Absolute start time of each segment [s]."""
         return self.motion_start + np.concatenate(([0.0], np.cumsum(self.segment_durations)[:-1]))
 
+    @property
+    def segments(self) -> tuple[tuple[float, float], ...]:
+        """(start [s], duration [s]) of each waypoint-to-waypoint segment."""
+        return tuple((float(a), float(d)) for a, d in zip(self.segment_starts,
+                                                          self.segment_durations, strict=True))
+
     def path_point(self, p: ArrayLike) -> Array:
         """EE position at normalised motion time p in [0, 1]."""
         q, scalar = _path_parameter(p)
         pts = self.sample(self.motion_start + q * self.duration)[0]
         return pts[0] if scalar else pts
 
-    def sample(self, t: ArrayLike) -> tuple[Array, Array, Array]:
-        """EE position, velocity, acceleration (N, 2) at times t (N,)."""
-        t = self._times(t)
+    def _geometry(self, seg: NDArray[np.intp], p: Array, pd: Array,
+                  pdd: Array) -> tuple[Array, Array, Array]:
         wps = np.array(self.waypoints)
-        starts, durs = self.segment_starts, self.segment_durations
-        seg = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, len(durs) - 1)
-        p, pd, pdd, _ = rest_to_rest(t - starts[seg], durs[seg])
         delta = wps[seg + 1] - wps[seg]
         return wps[seg] + p[:, None] * delta, pd[:, None] * delta, pdd[:, None] * delta
 

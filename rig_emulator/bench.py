@@ -229,11 +229,104 @@ def estimator_part(n_modes: int, with_filterpy: bool = False) -> Callable[[int],
     return part
 
 
+def _closed_loop(mode: str = "paper+damping"):
+    from estimator_core.controller import ControllerParameters
+
+    from .closedloop import ClosedLoop, ClosedLoopConfig
+
+    cfg = ClosedLoopConfig(controller=ControllerParameters.for_mode(mode), mode=mode)
+    loop = ClosedLoop(cfg, np.random.default_rng(0), (0.40, 0.80))
+    loop.start(default_line())
+    return loop
+
+
+def bench_closed_loop(batches: int = DEFAULT_BATCHES, batch: int = DEFAULT_BATCH,
+                      warmup: int = DEFAULT_WARMUP) -> dict:
+    """Median (p10, p90) wall time per sample [µs] of ``ClosedLoop.advance`` (emulator
+    n_e = 6, both filters, controller `paper+damping`) on batches of ``batch`` samples of the
+    default line (restarted when it runs out, then held)."""
+    batches = _check_count("batches", batches, 1)
+    batch = _check_count("batch", batch, 1)
+    warmup = _check_count("warmup", warmup, 1)
+    loop = _closed_loop()
+    n_line = loop._ff.t.size - 1
+    done = 0
+
+    def step() -> None:
+        nonlocal loop, done
+        if done + batch > n_line:
+            loop = _closed_loop()
+            done = 0
+        loop.advance(batch)
+        done += batch
+
+    for _ in range(warmup):
+        step()
+    per_step = np.empty(batches)
+    for i in range(batches):
+        t0 = time.perf_counter()
+        step()
+        per_step[i] = (time.perf_counter() - t0) / batch * 1e6
+    p10, median, p90 = _percentiles(per_step)
+    return {"us_per_step": median, "us_per_step_p10": p10, "us_per_step_p90": p90}
+
+
+def bench_controller(batches: int = DEFAULT_BATCHES, batch: int = DEFAULT_BATCH) -> dict:
+    """The controller block alone (``controller_run_into``) on the estimates and desired
+    motion recorded in one closed-loop run of the default line."""
+    from estimator_core.controller import controller_run_into
+
+    batches = _check_count("batches", batches, 1)
+    batch = _check_count("batch", batch, 1)
+    loop = _closed_loop()
+    n = loop._ff.t.size - 1
+    e, s, c, p_des, v_des = loop.advance(n)
+    del e
+    gamma = np.repeat(loop._lw.gamma[None], n, axis=0)  # recorded per run, constant enough here
+    cmd_next = np.ascontiguousarray(c.cmd)
+    S_est = np.ascontiguousarray(s.drives[:, :, 0])
+    corr = np.empty((batch, 3, 2))
+    flags = np.empty(batch, dtype=np.int64)
+    kp, cs = loop._kp, loop.state
+    per_step = np.empty(batches)
+    pos = 0
+    for i in range(batches + DEFAULT_WARMUP):
+        if pos + batch > n:
+            pos = 0
+        sl = slice(pos, pos + batch)
+        args = [np.ascontiguousarray(a[sl]) for a in (s.ee, s.ee_vel, p_des, v_des, S_est,
+                                                     c.xi_dot, gamma, cmd_next)]
+        t0 = time.perf_counter()
+        controller_run_into(kp, cs, *args, corr, flags)
+        dt = (time.perf_counter() - t0) / batch * 1e6
+        if i >= DEFAULT_WARMUP:
+            per_step[i - DEFAULT_WARMUP] = dt
+        pos += batch
+    p10, median, p90 = _percentiles(per_step)
+    return {"us_per_step": median, "us_per_step_p10": p10, "us_per_step_p90": p90}
+
+
+def controller_part(repeats: int) -> dict:
+    """``controller_us_per_step`` and ``closed_loop_us_per_step`` (target <= 25 µs, i.e.
+    >= 10x real time at T = 250 µs), each with p10/p90."""
+    ctl = bench_controller(batches=repeats)
+    cl = bench_closed_loop(batches=repeats)
+    return {
+        "controller_us_per_step": ctl["us_per_step"],
+        "controller_us_per_step_p10": ctl["us_per_step_p10"],
+        "controller_us_per_step_p90": ctl["us_per_step_p90"],
+        "closed_loop_us_per_step": cl["us_per_step"],
+        "closed_loop_us_per_step_p10": cl["us_per_step_p10"],
+        "closed_loop_us_per_step_p90": cl["us_per_step_p90"],
+    }
+
+
 BENCH_PARTS: dict[str, Callable[[int], dict]] = {
     "emulator1": emulator_part(1),
     "emulator6": emulator_part(6),
     "estimator1": estimator_part(1, with_filterpy=True),
     "estimator6": estimator_part(6),
+    "controller": controller_part,
 }
 
 

@@ -14,7 +14,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from estimator_core._jit import njit_borrowing
+from estimator_core._jit import njit, njit_borrowing
 from estimator_core.analysis import locked_matrices, rest_state
 from estimator_core.kinematics import inverse_kinematics, rigid_angles
 from estimator_core.model import (
@@ -164,6 +164,38 @@ def allocate_emulator_batch(N: int, f: int, n_gauges: int) -> EmulatorBatch:
                          np.empty((N, n_gauges)))
 
 
+@njit
+def emulate_sample_into(x, cmd, normals_k, uniforms_k, offset, out_left, out_val, sensor_p, h,
+                        n_sub, drive_mode, drive, c, newton_iter, tol, w, k, Q, QD, S, SD, SDD,
+                        F, EE, EEV, K, W, R, SM, KM):
+    """One sample of :func:`emulate_batch_into`: integrate with command ``cmd`` (3, 2), then
+    write the state and the sensor readings after the sample into row k of the outputs.
+    Returns True if the constraint closure converged."""
+    n = c.phi_J.shape[0]
+    f = n + 2
+    rp, rv, _, ok = rk4_step(x, cmd, h, n_sub, drive_mode, drive, c, newton_iter, tol, w)
+    q = x[:f]
+    qd = x[f:2 * f]
+    s = x[2 * f:2 * f + 2]
+    sd = x[2 * f + 2:2 * f + 4]
+    for i in range(f):
+        Q[k, i] = q[i]
+        QD[k, i] = qd[i]
+    for i in range(2):
+        S[k, i] = s[i]
+        SD[k, i] = sd[i]
+        SDD[k, i] = w.sdd0[i]
+        F[k, i] = w.F0[i]
+    ee_position_into(q, s, c, EE[k])
+    ee_velocity_into(q, qd, s, sd, c, EEV[k])
+    curvature_into(q, c, K[k])
+    W[k] = x[2 * f + 4]
+    R[k] = max(rp, rv)
+    sensor_sample_into(s, K[k], offset, out_left, out_val, normals_k, uniforms_k, sensor_p,
+                       SM[k], KM[k])
+    return ok
+
+
 @njit_borrowing
 def emulate_batch_into(x, cmds, normals, uniforms, offset, out_left, out_val, sensor_p, h,
                        n_sub, drive_mode, drive, c, newton_iter, tol, w, Q, QD, S, SD, SDD, F,
@@ -172,33 +204,13 @@ def emulate_batch_into(x, cmds, normals, uniforms, offset, out_left, out_val, se
     :func:`~rig_emulator.kernels.make_workspace` scratch, the outputs (the fields of
     :class:`EmulatorBatch`, preallocated) receive the state after each sample. Allocation-free
     and without reference counting. Returns the count of unconverged closures."""
-    N = cmds.shape[0]
-    n = c.phi_J.shape[0]
-    f = n + 2
     bad = 0
-    for k in range(N):
-        rp, rv, _, ok = rk4_step(x, cmds[k], h, n_sub, drive_mode, drive, c, newton_iter, tol, w)
-        if not ok:
+    for k in range(cmds.shape[0]):
+        if not emulate_sample_into(x, cmds[k], normals[k], uniforms[k], offset, out_left,
+                                   out_val, sensor_p, h, n_sub, drive_mode, drive, c,
+                                   newton_iter, tol, w, k, Q, QD, S, SD, SDD, F, EE, EEV, K, W,
+                                   R, SM, KM):
             bad += 1
-        q = x[:f]
-        qd = x[f:2 * f]
-        s = x[2 * f:2 * f + 2]
-        sd = x[2 * f + 2:2 * f + 4]
-        for i in range(f):
-            Q[k, i] = q[i]
-            QD[k, i] = qd[i]
-        for i in range(2):
-            S[k, i] = s[i]
-            SD[k, i] = sd[i]
-            SDD[k, i] = w.sdd0[i]
-            F[k, i] = w.F0[i]
-        ee_position_into(q, s, c, EE[k])
-        ee_velocity_into(q, qd, s, sd, c, EEV[k])
-        curvature_into(q, c, K[k])
-        W[k] = x[2 * f + 4]
-        R[k] = max(rp, rv)
-        sensor_sample_into(s, K[k], offset, out_left, out_val, normals[k], uniforms[k],
-                           sensor_p, SM[k], KM[k])
     return bad
 
 

@@ -1,4 +1,5 @@
-"""The ``flexrig`` command line: ``modes``, ``simulate``, ``compare-models``, ``bench``.
+"""The ``flexrig`` command line: ``modes``, ``simulate``, ``stability-map``, ``compare-models``,
+``bench``.
 
 Every subcommand validates all of its arguments before it runs anything (and before it creates a
 ``--record`` file); a bad argument prints one message to stderr and exits with code 2.  With
@@ -21,8 +22,10 @@ from typing import Any
 
 import numpy as np
 
+from estimator_core.controller import CONTROLLER_MODES, FEEDTHROUGH_SOURCES
 from estimator_core.modes import MAX_MODES, MODE_FAMILIES
 from estimator_core.params import RigParameters
+from estimator_core.shaping import SHAPER_KINDS
 from estimator_core.trajectories import (
     CircleTrajectory,
     LineTrajectory,
@@ -135,6 +138,26 @@ def _point(text: str) -> tuple[float, float]:
     return (x, y)
 
 
+def _gains(text: str) -> tuple[float, float]:
+    parts = text.split(",")
+    try:
+        P, D = (float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected P,D in s^-2,s^-1 (two numbers separated by a comma), got {text!r}"
+        ) from None
+    if not (math.isfinite(P) and math.isfinite(D)):
+        raise argparse.ArgumentTypeError(f"P,D must be finite numbers, got {text!r}")
+    return (P, D)
+
+
+def _non_negative(text: str) -> float:
+    value = _finite(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return value
+
+
 def _waypoints(text: str) -> tuple[tuple[float, float], ...]:
     items = [p for p in text.split(";") if p.strip()]
     if len(items) < 2:
@@ -232,9 +255,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_json(p)
     p.set_defaults(func=_cmd_modes, _parser=p)
 
-    p = sub.add_parser("simulate", help="open-loop feedforward run on the emulated rig",
-                       description="Run the rigid-model feedforward of a trajectory open loop "
-                                   "on the emulated rig and report the tracking figures.")
+    p = sub.add_parser("simulate", help="feedforward run on the emulated rig, estimator and "
+                                        "(optionally) the end-effector controller in the loop",
+                       description="Run the rigid-model feedforward of a trajectory on the "
+                                   "emulated rig with the estimator in the loop and, with "
+                                   "--controller, the end-effector feedback; report the "
+                                   "tracking, estimation and control figures.")
     _add_trajectory_options(p)
     g = p.add_argument_group("emulated rig")
     _add_model_options(g)
@@ -261,9 +287,50 @@ def build_parser() -> argparse.ArgumentParser:
                help="mode family of the estimator's model (default pinned)")
     _add_value(g, "--plot", metavar="OUT.png", default=None,
                help="draw the Fig. 4/5 analogues (curvature measured/estimated/true, "
-                    "estimated vs true tracking error) to a PNG file")
+                    "estimated vs true tracking error) to a PNG file; with "
+                    "--compare-controller the Fig. 7 analogue (error norm off/on, paths)")
+    g = p.add_argument_group("controller", "end-effector feedback on the estimate (section 5) "
+                             "and input shaping")
+    _add_value(g, "--controller", choices=CONTROLLER_MODES, default=None,
+               help="off (default), paper (PD (18) + G_c (19)), damping (modal damping of the "
+                    "first mode), paper+damping")
+    _add_value(g, "--gains", type=_gains, default=None, metavar="P,D",
+               help="PD gains in s^-2,s^-1 (defaults: paper 5,20; paper+damping 10,10)")
+    _add_value(g, "--damping-gain", type=_finite, default=None, metavar="K",
+               help="modal damping gain K in s^-1, added to 2 zeta_1 omega_1 (default 6)")
+    _add_value(g, "--shaper", choices=SHAPER_KINDS, default="none",
+               help="input shaping of the feedforward's path parameter: none, zv, zvd")
+    g.add_argument("--no-compensation", action="store_true",
+                   help="leave out the bending-mode compensation G_c (19)")
+    _add_value(g, "--compensator", choices=("model", "paper"), default="model",
+               help="numerator of G_c: the model's drives-locked first mode (default) or the "
+                    "paper's constants 246.1 s^-2 and 0.228 s^-1")
+    _add_value(g, "--feedthrough", choices=FEEDTHROUGH_SOURCES, default="exact",
+               help="D_r (17): exact at the estimated drive positions every sample (default) or "
+                    "the paper's table of 101 linearisations along the trajectory")
+    _add_value(g, "--settle-hold", type=_non_negative, default=60.0, metavar="S",
+               help="hold appended after the trajectory to measure settling_time_s "
+                    "(default 60 s; 0 = only the trajectory's own hold)")
+    g.add_argument("--compare-controller", action="store_true",
+                   help="run 'off' and the --controller mode (default paper+damping) on the "
+                        "same seed and report both and the improvement")
     _add_json(p)
     p.set_defaults(func=_cmd_simulate, _parser=p)
+
+    p = sub.add_parser("stability-map", help="PD gain map of the end-effector controller",
+                       description="Closed-loop runs of the default line (truth n_e = 6, servo "
+                                   "drives, default sensors, estimator n_e = 1 in the loop) for "
+                                   "P in {1, 5, 10, 20} s^-2 x D in {5, 10, 20, 40} s^-1: stable "
+                                   "or not, tracking rms, residual, largest corrections; and the "
+                                   "mode's default gains without G_c.")
+    _add_value(p, "--controller", choices=("paper", "paper+damping"), default="paper",
+               help="controller mode of the map (default paper)")
+    _add_value(p, "--seed", type=_seed, default=0, metavar="S",
+               help="seed of the sensor noise (default 0)")
+    _add_value(p, "--settle-hold", type=_non_negative, default=20.0, metavar="S",
+               help="hold after the motion over which stability is judged (default 20 s)")
+    _add_json(p)
+    p.set_defaults(func=_cmd_stability_map, _parser=p)
 
     p = sub.add_parser("compare-models", help="1-mode vs 6-mode model under the same feedforward",
                        description="The paper's Fig. 3: end-effector deviation between the "
@@ -491,37 +558,165 @@ def _estimator_params(args: argparse.Namespace):
     return params, echo
 
 
+def _controller_params(args: argparse.Namespace, mode: str):
+    from estimator_core.controller import ControllerParameters
+    from estimator_core.filters import CompensatorParameters
+
+    overrides: dict[str, Any] = {"compensation": not args.no_compensation,
+                                 "feedthrough": args.feedthrough,
+                                 "compensator": (CompensatorParameters.paper()
+                                                 if args.compensator == "paper" else None)}
+    if args.gains is not None:
+        overrides["P"], overrides["D"] = args.gains
+    if args.damping_gain is not None:
+        overrides["K"] = args.damping_gain
+    try:
+        params = ControllerParameters.for_mode(mode, **overrides)
+    except ValueError as err:  # ParameterError
+        _fail(args, f"invalid controller configuration: {err}")
+    echo = {"mode": mode, "P": params.P, "D": params.D, "K": params.K,
+            "compensation": params.compensation, "compensator": args.compensator,
+            "feedthrough": params.feedthrough,
+            "shaper": args.shaper, "tau_off_s": params.tau_off,
+            "highpass_hz": {"gauge": params.highpass.gauge_hz,
+                            "velocity_error": params.highpass.velocity_error_hz,
+                            "acceleration": params.highpass.acceleration_hz},
+            "settle_hold_s": args.settle_hold}
+    return params, echo
+
+
+_CLOSED_LOOP_KEYS = ("tracking_rms_mm", "settling_time_s", "residual_mm", "correction_max_mm",
+                     "correction_velocity_max", "correction_acceleration_max",
+                     "command_saturated_samples", "feedthrough_singular_samples",
+                     "fault_samples", "diverged")
+
+
+def _closed_loop_result(trajectory, config, params, ctrl, mode, args):
+    from rig_emulator.closedloop import ClosedLoopConfig, simulate_closed_loop
+    from server.evaluation import evaluate_closed_loop
+
+    cfg = ClosedLoopConfig(emulator=config, estimator=params, controller=ctrl, mode=mode,
+                           shaper=args.shaper)
+    run = simulate_closed_loop(trajectory, cfg, np.random.default_rng(args.seed),
+                               extra_hold=args.settle_hold)
+    estimated = evaluate_closed_loop(run, params)
+    result = dict(estimated.metrics())
+    loop = run.metrics()
+    result.update({k: loop[k] for k in _CLOSED_LOOP_KEYS})
+    result["controller"] = mode
+    result["shaper"] = args.shaper
+    result["wall_s"] = loop["wall_s"]
+    result["real_time_factor"] = loop["real_time_factor"]
+    return result, run, estimated
+
+
+def _reduction(off: float | None, on: float | None) -> float | None:
+    if off is None or on is None or not off > 0:
+        return None
+    return 1.0 - on / off
+
+
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from rig_emulator.openloop import write_csv
-    from server.evaluation import simulate_with_estimator
 
     trajectory, traj_echo = _trajectory_from_args(args)
     config, config_echo = _emulator_config(args)
     params, est_echo = _estimator_params(args)
+    compare = bool(args.compare_controller)
+    mode = args.controller or ("paper+damping" if compare else "off")
+    if compare and mode == "off":
+        _fail(args, "--compare-controller compares 'off' with a controller: give --controller "
+                    "paper, damping or paper+damping (default paper+damping)")
+    ctrl, ctrl_echo = _controller_params(args, mode)
+    if args.shaper != "none":
+        try:
+            from estimator_core.modes import modal_basis
+            from estimator_core.shaping import model_shaper, shaped
+            from estimator_core.trajectories import feedforward
+
+            basis = modal_basis(config.rig, params.dae.family, params.dae.n_modes)
+            feedforward(config.rig, shaped(trajectory, model_shaper(
+                args.shaper, basis, tuple(np.asarray(trajectory.end_point, dtype=float)))))
+        except ValueError as err:
+            _fail(args, f"the {args.shaper}-shaped trajectory is infeasible: {err}")
     record = _check_record_path(args)
     plot = _check_plot_path(args)
     with _stdout_to_stderr(args.json):
-        estimated = simulate_with_estimator(trajectory, config, params,
-                                            np.random.default_rng(args.seed))
-        result = dict(estimated.metrics())
+        result, run, estimated = _closed_loop_result(trajectory, config, params, ctrl, mode,
+                                                     args)
+        if compare:
+            off_ctrl, _ = _controller_params(args, "off")
+            off, off_run, _ = _closed_loop_result(trajectory, config, params, off_ctrl, "off",
+                                                  args)
+            on = result
+            s_off, s_on = off["settling_time_s"], on["settling_time_s"]
+            result = {"off": off, "on": on,
+                      "tracking_rms_reduction": _reduction(off["tracking_rms_mm"],
+                                                           on["tracking_rms_mm"]),
+                      "residual_reduction": _reduction(off["residual_mm"], on["residual_mm"]),
+                      "settling_speedup": (s_off / s_on if s_off is not None and s_on
+                                           else None)}
         if record is not None:
-            write_csv(record, estimated.record_columns())
+            cols = estimated.record_columns()
+            n = len(cols["t"])
+            cols["s1_corr"] = run.corr[:n, 0, 0]
+            cols["s2_corr"] = run.corr[:n, 0, 1]
+            write_csv(record, cols)
         if plot is not None:
-            from server.plots import plot_estimation
+            if compare:
+                from server.plots import plot_controller_comparison
 
-            plot_estimation(estimated, plot)
+                plot_controller_comparison(off_run, run, plot)
+            else:
+                from server.plots import plot_estimation
+
+                plot_estimation(estimated, plot)
     result["trajectory"] = traj_echo
     result["config"] = config_echo
     result["estimator"] = est_echo
+    result["controller_config"] = ctrl_echo
 
     def text(r: dict) -> None:
-        print(f"open-loop run: {_format(r['trajectory'])}")
+        print(f"run: {_format(r['trajectory'])}")
         print(f"emulated rig: {_format(r['config'])}")
         print(f"estimator: {_format(r['estimator'])}")
-        _print_table({k: v for k, v in r.items()
-                      if k not in ("trajectory", "config", "estimator")})
+        print(f"controller: {_format(r['controller_config'])}")
+        echo = ("trajectory", "config", "estimator", "controller_config")
+        if compare:
+            for part in ("off", "on"):
+                print(f"controller {part}:")
+                _print_table(r[part])
+            _print_table({k: v for k, v in r.items() if k not in echo + ("off", "on")})
+        else:
+            _print_table({k: v for k, v in r.items() if k not in echo})
         if record is not None:
-            print(f"recorded {r['steps'] + 1} samples to {record}")
+            print(f"recorded the trajectory's samples to {record}")
+
+    _emit(args, result, text)
+    return 0
+
+
+def _cmd_stability_map(args: argparse.Namespace) -> int:
+    from estimator_core.controller import ControllerParameters
+    from estimator_core.trajectories import default_line
+    from rig_emulator.closedloop import ClosedLoopConfig, stability_map
+
+    if args.settle_hold < 4.0:
+        _fail(args, f"--settle-hold must be >= 4 s to judge the decay, got {args.settle_hold}")
+    cfg = ClosedLoopConfig(controller=ControllerParameters.for_mode(args.controller),
+                           mode=args.controller)
+    with _stdout_to_stderr(args.json):
+        result = stability_map(default_line(), cfg, seed=args.seed, hold=args.settle_hold)
+
+    def text(r: dict) -> None:
+        print(f"stability map, controller {r['mode']}, seed {r['seed']}, hold {r['hold_s']} s")
+        print(f"  {'P':>5} {'D':>5}  {'stable':>6}  {'rms mm':>8}  {'resid mm':>9}  "
+              f"{'corr mm':>8}")
+        for row in r["grid"] + [r["without_compensation"]]:
+            tag = "" if row["compensation"] else "  (without G_c)"
+            print(f"  {row['P']:>5g} {row['D']:>5g}  {str(row['stable']):>6}  "
+                  f"{row['tracking_rms_mm']:>8.2f}  {row['residual_mm']:>9.2f}  "
+                  f"{row['correction_max_mm']:>8.2f}{tag}")
 
     _emit(args, result, text)
     return 0

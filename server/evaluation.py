@@ -156,7 +156,29 @@ def estimate_run(run: OpenLoopRun, params: EstimatorParameters,
     t0 = time.perf_counter()
     batch = est.run(run.s_meas[1:], run.kappa_meas[1:])
     wall = time.perf_counter() - t0
-    counters = est.counters._asdict()
+    return _evaluated(run, params, est, batch, wall, est.counters._asdict(), est_initial,
+                      baselines)
+
+
+def evaluate_closed_loop(run, params: EstimatorParameters,
+                         baselines: bool = True) -> EstimatedRun:
+    """The figures of a closed-loop run (``rig_emulator.closedloop.ClosedLoopRun``): the
+    in-loop estimates over the trajectory, with the same baselines (re-run on the same
+    measurements)."""
+    ol = run.open_run
+    est = Estimator(ol.config.rig, params)
+    est.reset(ol.s_meas[0])  # replayed on the same readings only to time it on its own
+    t0 = time.perf_counter()
+    est.run(ol.s_meas[1:], ol.kappa_meas[1:])
+    wall = time.perf_counter() - t0
+    return _evaluated(ol, params, est, run.estimates, wall, run.estimator_counters,
+                      (run.initial_ee, run.initial_cov), baselines)
+
+
+def _evaluated(run: OpenLoopRun, params: EstimatorParameters, est: Estimator,
+               batch: EstimatorBatch, wall: float, counters: dict, est_initial,
+               baselines: bool) -> EstimatedRun:
+    rig = run.config.rig
     gf = st = rg = None
     if baselines:
         gfe = Estimator(rig, params, basis=est.basis)

@@ -56,3 +56,39 @@ def plot_estimation(estimated: EstimatedRun, path: str | Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_controller_comparison(off, on, path: str | Path, window_s: float = 6.0) -> Path:
+    """The paper's Fig. 7 analogue: end-effector tracking error norm (true and estimated) with
+    the controller off and on, the corrections s_c, and the paths (desired, off, on).
+    ``off``/``on`` are ``rig_emulator.closedloop.ClosedLoopRun``s of the same trajectory."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 3, figsize=(16, 5), constrained_layout=True)
+    for run, name, color in ((off, "off", "tab:red"), (on, "on", "tab:blue")):
+        sel = run.t <= run.trajectory.motion_end + window_s
+        t = run.t[sel]
+        err = 1e3 * np.linalg.norm(run.ee_true[sel] - run.ee_des[sel], axis=1)
+        err_est = 1e3 * np.linalg.norm(run.ee_est[sel] - run.ee_des[sel], axis=1)
+        ax[0].plot(t, err, color=color, lw=1.0, label=f"{name}: true")
+        ax[0].plot(t, err_est, color=color, lw=0.8, ls="--", label=f"{name}: estimated")
+        if name == "on":
+            ax[1].plot(t, 1e3 * run.corr[sel, 0, 0], label="s_c1")
+            ax[1].plot(t, 1e3 * run.corr[sel, 0, 1], label="s_c2")
+        ax[2].plot(1e3 * run.ee_true[sel, 0], 1e3 * run.ee_true[sel, 1], color=color, lw=1.0,
+                   label=f"true, controller {name}")
+    ax[2].plot(1e3 * on.ee_des[:, 0], 1e3 * on.ee_des[:, 1], "k--", lw=1.0, label="desired")
+    ax[0].set(xlabel="t [s]", ylabel="||p - p_d|| [mm]", title="tracking error norm")
+    ax[1].set(xlabel="t [s]", ylabel="[mm]", title=f"position corrections ({on.config.mode})")
+    ax[2].set(xlabel="x [mm]", ylabel="y [mm]", title="paths")
+    ax[2].set_aspect("equal", adjustable="datalim")
+    for a in ax:
+        a.grid(True, lw=0.3)
+        a.legend(fontsize=8)
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

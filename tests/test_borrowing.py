@@ -61,7 +61,7 @@ def test_reachable_set_covers_the_hot_paths():
     kernels = _kernels()
     reach = _reachable(kernels)
     entries = {n for n, (_, _, e) in kernels.items() if e}
-    assert {"estimator_run_into", "emulate_batch_into"} <= entries
+    assert {"estimator_run_into", "emulate_batch_into", "closed_loop_batch_into"} <= entries
     for name in ("dae_ukf_step", "minimal_rhs_rows", "mass_matrix_into", "rk4_step",
                  "rig_rhs", "singer_ukf_step", "close_constraints_inplace"):
         assert name in reach, name
@@ -81,6 +81,18 @@ run = default_line_run()  # compiles the emulator's entry point
 est = Estimator(run.config.rig, estimator_parameters(1))
 est.reset(run.s_meas[0])
 assert np.isfinite(est.run(run.s_meas[1:50], run.kappa_meas[1:50]).ee).all()
+from estimator_core.controller import ControllerParameters
+from estimator_core.trajectories import default_line
+from rig_emulator.closedloop import ClosedLoop, ClosedLoopConfig
+loop = ClosedLoop(ClosedLoopConfig(mode="paper+damping", controller=ControllerParameters(
+    feedthrough="table")), np.random.default_rng(0), (0.40, 0.80))
+loop.start(default_line())
+e, s, c, p_des, v_des = loop.advance(100)  # compiles the closed-loop entry point
+assert np.isfinite(e.ee).all()
+from estimator_core.controller import controller_run_into
+controller_run_into(loop._kp, loop.state, s.ee, s.ee_vel, p_des, v_des,
+                    np.ascontiguousarray(s.drives[:, :, 0]), c.xi_dot, np.zeros((100, 2)),
+                    c.cmd, np.empty((100, 3, 2)), np.empty(100, dtype=np.int64))
 
 def holds_array(ty):
     if isinstance(ty, types.Array):

@@ -14,8 +14,9 @@ import pytest
 from server.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
-SHORT = ["--hold", "0.2"]  # a short run where the defaults are not what is tested
-FAST = ["--drives", "ideal", "--sensors", "clean"]
+SHORT = ["--hold", "0.2", "--settle-hold", "0"]  # a short run where the defaults are not
+# what is tested (no 60 s settling hold)
+FAST = ["--drives", "ideal", "--sensors", "clean", "--settle-hold", "0"]
 METRIC_KEYS = {"duration_s", "steps", "tracking_error_rms_mm", "tracking_error_max_mm",
                "overshoot_mm", "constraint_residual_max", "wall_s", "real_time_factor"}
 RECORD_COLUMNS = ["t", "s1_cmd", "s2_cmd", "s1", "s2", "ee_x_des", "ee_y_des", "ee_x_true",
@@ -167,6 +168,16 @@ def test_simulate_text_output(capsys):
     (["simulate", "--sensors", "noisy"], ["--sensors", "default", "clean"]),
     (["simulate", "--drives", "perfect"], ["--drives", "servo", "ideal"]),
     (["simulate", "--trajectory", "spiral"], ["--trajectory", "line", "circle", "p2p"]),
+    (["simulate", "--controller", "pid"], ["--controller", "paper+damping"]),
+    (["simulate", "--controller", "paper", "--gains", "5"], ["--gains", "P,D"]),
+    (["simulate", "--controller", "paper", "--gains", "100,20"], ["P", "[5, 20]"]),
+    (["simulate", "--controller", "paper", "--gains", "5,-1"], ["D", "[5, 20]"]),
+    (["simulate", "--controller", "damping", "--damping-gain", "-1"], ["K", "[0, 20]"]),
+    (["simulate", "--controller", "damping", "--damping-gain", "nan"], ["--damping-gain",
+                                                                        "finite"]),
+    (["simulate", "--shaper", "zvdd"], ["--shaper", "zv", "zvd"]),
+    (["simulate", "--settle-hold", "-1"], ["--settle-hold", ">= 0"]),
+    (["simulate", "--compare-controller", "--controller", "off"], ["--compare-controller"]),
     (["simulate", "--radius", "0.1"], ["--radius", "circle"]),
     (["simulate", "--trajectory", "circle", "--waypoints", "0,0;1,1"], ["--waypoints", "p2p"]),
     (["simulate", "--trajectory", "circle", "--radius", "0"], ["--radius", "> 0"]),
@@ -255,16 +266,16 @@ def test_json_stdout_not_polluted_by_library_output(capfd, monkeypatch):
     """Whatever is printed while computing (Python or C level) goes to stderr under --json."""
     import os
 
-    import server.evaluation as openloop  # the simulate command's own reference
+    import server.evaluation as evaluation  # the simulate command's own reference
 
-    original = openloop.simulate_open_loop
+    original = evaluation.evaluate_closed_loop
 
     def noisy(*args, **kwargs):
         print("python-level chatter")
         os.write(1, b"fd-level chatter\n")
         return original(*args, **kwargs)
 
-    monkeypatch.setattr(openloop, "simulate_open_loop", noisy)
+    monkeypatch.setattr(evaluation, "evaluate_closed_loop", noisy)
     assert main(["simulate", *SHORT, *FAST, "--json"]) == 0
     out, err = capfd.readouterr()
     assert METRIC_KEYS <= set(json.loads(out))
@@ -324,3 +335,34 @@ def test_simulate_rejects_bad_estimator_options(argv, words, capsys, tmp_path, m
     for w in words:
         assert w in err
     assert not list(tmp_path.iterdir())
+
+
+# ----------------------------------------------------------------------------- controller
+
+
+def test_compare_controller_reports_both_runs_and_the_gains(capsys, tmp_path):
+    png = tmp_path / "fig7.png"
+    r = run_json(capsys, "simulate", "--compare-controller", "--settle-hold", "3", "--plot",
+                 str(png))
+    assert set(r) >= {"off", "on", "tracking_rms_reduction", "residual_reduction",
+                      "settling_speedup", "controller_config"}
+    assert r["off"]["controller"] == "off" and r["on"]["controller"] == "paper+damping"
+    assert set(r["off"]) == set(r["on"])
+    for key in ("controller", "shaper", "correction_max_mm", "settling_time_s", "residual_mm",
+                "diverged", "ee_est_error_rms_mm", "tracking_rms_mm"):
+        assert key in r["on"], key
+    assert r["off"]["correction_max_mm"] == 0.0
+    assert r["on"]["correction_max_mm"] > 0.0
+    assert r["tracking_rms_reduction"] == pytest.approx(
+        1 - r["on"]["tracking_rms_mm"] / r["off"]["tracking_rms_mm"])
+    assert r["tracking_rms_reduction"] > 0.2
+    assert r["controller_config"]["P"] == 10.0 and r["controller_config"]["K"] == 6.0
+    assert png.stat().st_size > 10_000
+
+
+def test_controller_off_is_the_open_loop_run(capsys):
+    off = run_json(capsys, "simulate", *SHORT, *FAST)
+    assert off["controller"] == "off" and off["correction_max_mm"] == 0.0
+    zv = run_json(capsys, "simulate", *SHORT, *FAST, "--shaper", "zv")
+    assert zv["shaper"] == "zv"
+    assert zv["overshoot_mm"] < 0.05 * off["overshoot_mm"]

@@ -143,16 +143,24 @@ def test_other_models_run_closed_and_finite(nominal_runs, n_modes, family):
         assert m["ee_est_error_rms_mm"] <= 0.8
 
 
-def test_clamped_machinery_on_a_consistent_truth():
-    """With a clamped truth the clamped 6-mode estimator, whose projection mixes alpha_1 and
-    q_e, follows it closely: the general DAE machinery works."""
-    run = simulate_open_loop(default_line(), EmulatorConfig(family="clamped"),
-                             np.random.default_rng(0))
-    m = estimate_run(run, EstimatorParameters(dae=DaeUkfParameters(n_modes=6, family="clamped")
-                                              )).metrics()
-    assert m["ee_est_error_rms_mm"] < 0.2
-    assert m["ee_est_error_rms_mm"] < m["ee_gaugefree_error_rms_mm"]
-    assert m["estimator_residual_max"] <= 1e-10
+def test_clamped_machinery_is_consistent_on_a_converged_clamped_truth():
+    """The general machinery (section 3): clamped modes, whose projection mixes alpha_1 and
+    q_e, estimator n_e = 4 against a converged clamped truth (n_e = 10; a 6-mode clamped truth
+    is not converged at the gauges), seeds 0-9: closure, no divergence, NEES in [1, 3] on
+    average and below 6 on every seed, with the family's default Q fixed before the runs."""
+    params = EstimatorParameters(dae=DaeUkfParameters(n_modes=4, family="clamped"))
+    nees = []
+    for seed in SEEDS:
+        run = simulate_open_loop(default_line(), EmulatorConfig(family="clamped", n_modes=10),
+                                 np.random.default_rng(seed))
+        m = estimate_run(run, params, baselines=False).metrics()
+        assert m["estimator_residual_max"] <= 1e-10
+        assert not m["estimator_diverged"]
+        assert m["newton_nonconverged"] == 0
+        assert m["ee_est_error_rms_mm"] < 0.8
+        nees.append(m["nees_mean"])
+    assert 1.0 <= np.mean(nees) <= 3.0
+    assert max(nees) <= 6.0
 
 
 def test_rejects_bad_parameters():

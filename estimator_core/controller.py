@@ -1,0 +1,429 @@
+"""End-effector feedback controller, section 5 of the paper (16)-(19), and the modal damping
+that goes beyond it.
+
+Per sample, from the estimate of that sample (never the truth) and the desired motion:
+
+1. errors e = p_d - p_hat, e' = HP(v_d - v_hat) (high-pass against velocity drift);
+2. paper's PD (18) as an end-effector acceleration demand u = P e + D e' (the desired
+   acceleration is in the feedforward already), bending-mode compensation G_c (19) on u;
+3. a_pd = D_r^{-1} G_c(u) with the rigid feedthrough (17) at the estimated drive positions
+   (exact, or the nearest of the paper's 101 linearisations along the trajectory); an
+   ill-conditioned D_r (cond > cond_max) is flagged and not inverted;
+4. modal damping: a_dmp = -K gamma (gamma^T gamma)^{-1} xi'_1 with gamma the first-mode input
+   influence of the drive accelerations (xi''_1 = ... + gamma^T s''), so the loop adds K to
+   2 zeta_1 omega_1 of the first mode;
+5. a_c = a_pd + a_dmp while enabled (in mode ``damping`` the return law below is added, or
+   the integrated damping accelerations would drift); when disabled a critically damped return
+   a_c = -w_r^2 s_c - 2 w_r s_c' brings the corrections back to zero (tau_off = 6.64 / w_r to
+   1 % of the start); a_c is high-passed, limited and integrated into s_c, s_c' (exactly, for a
+   constant a_c over the sample). The filters run in both states, so switching on continues
+   from the current state (bumpless).
+
+The kernels are allocation-free and return no arrays (they run below the reference-count-free
+closed-loop entry point).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+
+from ._jit import njit, njit_borrowing
+from .filters import (
+    CompensatorParameters,
+    HighPassParameters,
+    biquad_step,
+    compensator_coefficients,
+    first_order_step,
+)
+from .kinematics import COND_MAX
+from .params import ParameterError, RigParameters
+
+CONTROLLER_MODES = ("off", "paper", "damping", "paper+damping")
+FEEDTHROUGH_SOURCES = ("exact", "table")
+
+# documented bounds of the tunable values (the stable set of the stability map, README)
+P_BOUNDS = (5.0, 20.0)  # s^-2
+D_BOUNDS = (5.0, 20.0)  # s^-1
+EXPLORE_BOUNDS = (0.0, 200.0)  # P and D of the stability map (explore=True), exclusive of 0
+K_BOUNDS = (0.0, 20.0)  # s^-1, added 2 zeta_1 omega_1 of the first mode
+RETURN_BOUNDS_HZ = (0.05, 5.0)
+
+# indices into ControllerKernelParams.values
+_P, _D, _K, _WR, _ALIM, _VLIM, _STROKE, _COND, _T, _X10, _X20, _LJ, _L2, _L = range(14)
+# indices into the int64 switch array
+SW_ENABLED, SW_PAPER, SW_DAMPING, SW_COMPENSATION, SW_TABLE = range(5)
+# flag bits of the per-sample status
+FLAG_SATURATED = 1
+FLAG_SINGULAR = 2
+FLAG_NONFINITE = 4
+
+
+def _bounded(name: str, value: object, lo: float, hi: float, unit: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise ParameterError(f"controller {name} must be a number in [{lo:g}, {hi:g}] {unit}, "
+                             f"got {value!r}")
+    v = float(value)
+    if not (math.isfinite(v) and lo <= v <= hi):
+        raise ParameterError(f"controller {name} = {value!r} is outside the validated range "
+                             f"[{lo:g}, {hi:g}] {unit}")
+    return v
+
+
+@dataclass(frozen=True)
+class ControllerParameters:
+    """Tuning of the end-effector controller (SI units). Validated on construction; the gain
+    bounds are the stable set of the stability map (README)."""
+
+    P: float = 5.0  # s^-2, paper
+    D: float = 20.0  # s^-1, paper
+    K: float = 6.0  # s^-1, modal damping gain (added 2 zeta_1 omega_1)
+    compensation: bool = True  # G_c (19) on the PD signals
+    compensator: CompensatorParameters | None = None  # None: from the model's first mode
+    highpass: HighPassParameters = field(default_factory=HighPassParameters)
+    feedthrough: str = "exact"  # 'exact' J_r(s) every sample, or the paper's 'table'
+    return_frequency_hz: float = 0.5  # w_r / 2 pi of the return to zero when switched off
+    cond_max: float = COND_MAX
+    explore: bool = False  # True: P, D only > 0 (the stability map probes outside the bounds)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.explore, bool):
+            raise ParameterError(f"explore must be True or False, got {self.explore!r}")
+        p_b, d_b = (EXPLORE_BOUNDS, EXPLORE_BOUNDS) if self.explore else (P_BOUNDS, D_BOUNDS)
+        object.__setattr__(self, "P", _bounded("P", self.P, *p_b, "s^-2"))
+        object.__setattr__(self, "D", _bounded("D", self.D, *d_b, "s^-1"))
+        if self.P <= 0 or self.D <= 0:
+            raise ParameterError("controller P and D must be > 0")
+        object.__setattr__(self, "K", _bounded("damping gain K", self.K, *K_BOUNDS, "s^-1"))
+        object.__setattr__(self, "return_frequency_hz",
+                           _bounded("return frequency", self.return_frequency_hz,
+                                    *RETURN_BOUNDS_HZ, "Hz"))
+        if self.feedthrough not in FEEDTHROUGH_SOURCES:
+            raise ParameterError(f"feedthrough must be one of {FEEDTHROUGH_SOURCES}, "
+                                 f"got {self.feedthrough!r}")
+        if not isinstance(self.compensation, bool):
+            raise ParameterError(f"compensation must be True or False, got "
+                                 f"{self.compensation!r}")
+        if self.compensator is not None and not isinstance(self.compensator,
+                                                           CompensatorParameters):
+            raise ParameterError("compensator must be a CompensatorParameters or None")
+        if not isinstance(self.highpass, HighPassParameters):
+            raise ParameterError("highpass must be a HighPassParameters")
+        _bounded("cond_max", self.cond_max, 2.0, 1e6, "")
+
+    @classmethod
+    def for_mode(cls, mode: str, **overrides) -> ControllerParameters:
+        """Documented defaults of a controller mode (README): `paper` P = 5 s^-2, D = 20 s^-1
+        (the paper's); `paper+damping` P = 10 s^-2, D = 10 s^-1, K = 6 s^-1; `damping` and
+        `off` K = 6 s^-1. ``overrides`` replace single fields."""
+        if mode not in CONTROLLER_MODES:
+            raise ParameterError(f"controller mode must be one of {CONTROLLER_MODES}, "
+                                 f"got {mode!r}")
+        base = {"paper": {}, "paper+damping": {"P": 10.0, "D": 10.0}}.get(mode, {})
+        return cls(**{**base, **overrides})
+
+    @property
+    def tau_off(self) -> float:
+        """Time [s] for the corrections to return to 1 % after switching off."""
+        return 6.638 / (2.0 * math.pi * self.return_frequency_hz)
+
+
+class ControllerKernelParams(NamedTuple):
+    """Numbers of the controller kernel; replaced in place between batches."""
+
+    values: np.ndarray  # (14,) see the _P ... _L indices
+    gc: np.ndarray  # (5,) biquad of G_c
+    hp_vel: np.ndarray  # (3,) first-order high-pass on the velocity error
+    hp_acc: np.ndarray  # (3,) ... on a_c
+    table_s: np.ndarray  # (n, 2) drive positions of the D_r table
+    table_D: np.ndarray  # (n, 2, 2) D_r at those positions
+    switches: np.ndarray  # (5,) int64: enabled, paper, damping, compensation, table
+
+
+class ControllerState(NamedTuple):
+    """Explicit state of the controller block."""
+
+    gc: np.ndarray  # (2, 2) G_c states, x and y channel
+    hp_vel: np.ndarray  # (2, 1)
+    hp_acc: np.ndarray  # (2, 1)
+    corr: np.ndarray  # (3, 2) s_c, s_c', a_c (the correction of the next command)
+    scratch: np.ndarray  # (8,)
+    flags: np.ndarray  # (1,) int64 status bits of the last sample
+
+
+def make_controller_state() -> ControllerState:
+    return ControllerState(np.zeros((2, 2)), np.zeros((2, 1)), np.zeros((2, 1)),
+                           np.zeros((3, 2)), np.zeros(8), np.zeros(1, dtype=np.int64))
+
+
+def mode_switches(mode: str, enabled: bool, params: ControllerParameters) -> np.ndarray:
+    """The int64 switch array of a controller mode."""
+    if mode not in CONTROLLER_MODES:
+        raise ParameterError(f"controller mode must be one of {CONTROLLER_MODES}, got {mode!r}")
+    if not isinstance(enabled, bool):
+        raise ParameterError(f"enabled must be True or False, got {enabled!r}")
+    sw = np.zeros(5, dtype=np.int64)
+    sw[SW_ENABLED] = int(enabled and mode != "off")
+    sw[SW_PAPER] = int(mode in ("paper", "paper+damping"))
+    sw[SW_DAMPING] = int(mode in ("damping", "paper+damping"))
+    sw[SW_COMPENSATION] = int(params.compensation)
+    sw[SW_TABLE] = int(params.feedthrough == "table")
+    return sw
+
+
+def kernel_params(params: ControllerParameters, rig: RigParameters, compensator:
+                  CompensatorParameters, table: tuple[np.ndarray, np.ndarray] | None,
+                  switches: np.ndarray) -> ControllerKernelParams:
+    """Arrays of the kernel for validated parameters (table: the paper's D_r table)."""
+    T = rig.T
+    values = np.array([params.P, params.D, params.K, 2.0 * math.pi * params.return_frequency_hz,
+                       rig.a_max, rig.v_max, rig.stroke, params.cond_max, T, rig.x_10,
+                       rig.x_20, rig.l_J, rig.l_2, rig.L])
+    hv, ha = _highpass_pair(params, T)
+    if table is None:
+        ts, tD = np.zeros((1, 2)), np.zeros((1, 2, 2))
+    else:
+        ts, tD = (np.ascontiguousarray(a, dtype=float) for a in table)
+    return ControllerKernelParams(values, np.ascontiguousarray(
+        compensator_coefficients(compensator, T), dtype=float), hv, ha, ts, tD,
+        np.ascontiguousarray(switches, dtype=np.int64))
+
+
+def _highpass_pair(params: ControllerParameters, T: float) -> tuple[np.ndarray, np.ndarray]:
+    _, hv, ha = params.highpass.coefficients(T)
+    return np.ascontiguousarray(hv, dtype=float), np.ascontiguousarray(ha, dtype=float)
+
+
+@njit
+def rigid_feedthrough_into(s, x_10, x_20, l_J, l_2, L, D):
+    """D_r(s) of (17) (EE acceleration per drive acceleration of the rigid equivalent model,
+    see :func:`estimator_core.kinematics.feedthrough_matrix`) into D (2, 2). Returns its
+    2-norm condition number (inf where the geometry does not exist)."""
+    p1x = x_10 + s[0]
+    p2x = x_20 + s[1]
+    d = p2x - p1x
+    if d == 0.0:
+        return np.inf
+    a = (d * d + l_J * l_J - l_2 * l_2) / (2.0 * d)
+    jy2 = l_J * l_J - a * a
+    if not jy2 > 0.0:
+        return np.inf
+    jy = np.sqrt(jy2)
+    c1 = a
+    c2 = a - d
+    k = L / l_J
+    cross = k * c1 * c2 / (jy * d)
+    D[0, 0] = 1.0 - k + k * c1 / d
+    D[0, 1] = -k * c2 / d
+    D[1, 0] = -cross
+    D[1, 1] = cross
+    frob2 = D[0, 0] ** 2 + D[0, 1] ** 2 + D[1, 0] ** 2 + D[1, 1] ** 2
+    det = abs(D[0, 0] * D[1, 1] - D[0, 1] * D[1, 0])
+    if not det > 0.0:
+        return np.inf
+    return (frob2 + np.sqrt(max(frob2 * frob2 - 4.0 * det * det, 0.0))) / (2.0 * det)
+
+
+@njit
+def nearest_table_entry(table_s, s):
+    """Index of the D_r table pose nearest (in drive space) to s."""
+    best = 0
+    dbest = np.inf
+    for i in range(table_s.shape[0]):
+        d0 = table_s[i, 0] - s[0]
+        d1 = table_s[i, 1] - s[1]
+        dd = d0 * d0 + d1 * d1
+        if dd < dbest:
+            dbest = dd
+            best = i
+    return best
+
+
+@njit
+def controller_step(kp, cs, p_est, v_est, p_des, v_des, s_est, xi_dot, gamma, cmd_next):
+    """One sample of the controller block (see the module docstring), in place on ``cs``.
+
+    Inputs (estimates and the desired motion only): p_est, v_est (2,) estimated end-effector
+    position and velocity; p_des, v_des (2,) desired; s_est (2,) estimated drive positions;
+    xi_dot the estimated first-mode modal velocity; gamma (2,) its input influence of the
+    drive accelerations; cmd_next (3, 2) the feedforward command the correction is added to
+    (for the limits). Writes the correction (s_c, s_c', a_c) into cs.corr and the status bits
+    into cs.flags[0]; returns the status bits.
+    """
+    v = kp.values
+    sw = kp.switches
+    T = v[_T]
+    flags = 0
+    sc = cs.scratch
+    # 1-2: PD demand on the end-effector error, velocity error high-passed, G_c on the signals
+    for i in range(2):
+        e = p_des[i] - p_est[i]
+        ed = first_order_step(kp.hp_vel, cs.hp_vel[i], v_des[i] - v_est[i])
+        u = v[_P] * e + v[_D] * ed
+        if sw[SW_COMPENSATION]:
+            u = biquad_step(kp.gc, cs.gc[i], u)
+        sc[i] = u
+    # 3: through D_r^{-1} at the estimated drive positions
+    D = cs.scratch[2:6].reshape((2, 2))
+    if sw[SW_TABLE]:
+        j = nearest_table_entry(kp.table_s, s_est)
+        for a in range(2):
+            for b in range(2):
+                D[a, b] = kp.table_D[j, a, b]
+        det_ = D[0, 0] * D[1, 1] - D[0, 1] * D[1, 0]
+        frob2 = D[0, 0] ** 2 + D[0, 1] ** 2 + D[1, 0] ** 2 + D[1, 1] ** 2
+        cond = (np.inf if det_ == 0.0 else
+                (frob2 + np.sqrt(max(frob2 * frob2 - 4.0 * det_ * det_, 0.0)))
+                / (2.0 * abs(det_)))
+    else:
+        cond = rigid_feedthrough_into(s_est, v[_X10], v[_X20], v[_LJ], v[_L2], v[_L], D)
+    a_pd0 = 0.0
+    a_pd1 = 0.0
+    if not cond <= v[_COND]:
+        flags |= FLAG_SINGULAR
+    else:
+        det_ = D[0, 0] * D[1, 1] - D[0, 1] * D[1, 0]
+        a_pd0 = (D[1, 1] * sc[0] - D[0, 1] * sc[1]) / det_
+        a_pd1 = (-D[1, 0] * sc[0] + D[0, 0] * sc[1]) / det_
+    # 4: modal damping through the first mode's input influence
+    a_d0 = 0.0
+    a_d1 = 0.0
+    g2 = gamma[0] * gamma[0] + gamma[1] * gamma[1]
+    if g2 > 0.0 and np.isfinite(xi_dot):
+        fac = -v[_K] * xi_dot / g2
+        a_d0 = fac * gamma[0]
+        a_d1 = fac * gamma[1]
+    # 5: switch, high-pass, limit, integrate
+    corr = cs.corr
+    wr = v[_WR]
+    for i in range(2):
+        ret = -wr * wr * corr[0, i] - 2.0 * wr * corr[1, i]
+        if sw[SW_ENABLED]:
+            a = 0.0
+            if sw[SW_PAPER]:
+                a += a_pd0 if i == 0 else a_pd1
+            else:
+                a += ret  # damping alone: nothing else holds s_c, so it leaks back to zero
+            if sw[SW_DAMPING]:
+                a += a_d0 if i == 0 else a_d1
+        else:
+            a = ret
+        a = first_order_step(kp.hp_acc, cs.hp_acc[i], a)
+        if not np.isfinite(a):
+            flags |= FLAG_NONFINITE
+            a = 0.0
+            cs.hp_acc[i, 0] = 0.0
+        # total command within the drive limits: |s''| <= a_max, |s'| <= v_max, |s| <= stroke
+        a_lo = -v[_ALIM] - cmd_next[2, i]
+        a_hi = v[_ALIM] - cmd_next[2, i]
+        if a < a_lo or a > a_hi:
+            a = min(max(a, a_lo), a_hi)
+            flags |= FLAG_SATURATED
+        vd = corr[1, i] + T * a
+        sd = corr[0, i] + T * corr[1, i] + 0.5 * T * T * a
+        v_lo = -v[_VLIM] - cmd_next[1, i]
+        v_hi = v[_VLIM] - cmd_next[1, i]
+        if vd < v_lo or vd > v_hi:
+            vd = min(max(vd, v_lo), v_hi)
+            flags |= FLAG_SATURATED
+        s_lo = -v[_STROKE] - cmd_next[0, i]
+        s_hi = v[_STROKE] - cmd_next[0, i]
+        if sd < s_lo or sd > s_hi:
+            sd = min(max(sd, s_lo), s_hi)
+            vd = 0.0
+            flags |= FLAG_SATURATED
+        corr[0, i] = sd
+        corr[1, i] = vd
+        corr[2, i] = a
+    cs.flags[0] = flags
+    return flags
+
+
+@njit_borrowing
+def controller_run_into(kp, cs, P_est, V_est, P_des, V_des, S_est, XI_dot, GAMMA, CMD_next,
+                        CORR, FLAGS):
+    """:func:`controller_step` over N recorded samples (rows of the inputs), the corrections
+    (N, 3, 2) and status bits (N,) into CORR and FLAGS. Allocation-free, no reference counting
+    (replays and benchmarks; the closed loop calls :func:`controller_step` itself)."""
+    for k in range(P_est.shape[0]):
+        FLAGS[k] = controller_step(kp, cs, P_est[k], V_est[k], P_des[k], V_des[k], S_est[k],
+                                   XI_dot[k], GAMMA[k], CMD_next[k])
+        for r in range(3):
+            for i in range(2):
+                CORR[k, r, i] = cs.corr[r, i]
+
+
+class DesiredMotion(NamedTuple):
+    """Desired end-effector motion at the estimate's instant and the feedforward command the
+    correction will be added to."""
+
+    position: np.ndarray  # (2,)
+    velocity: np.ndarray  # (2,)
+    next_command: np.ndarray  # (3, 2) s, s', s'' of the next sample
+
+
+class ControllerOutput(NamedTuple):
+    correction: np.ndarray  # (3, 2) s_c, s_c', a_c for the next command
+    flags: int  # FLAG_* bits
+    xi_dot: float
+    gamma: np.ndarray  # (2,)
+
+
+class Controller:
+    """The controller block for step-by-step use from Python (the closed-loop kernel calls
+    the same :func:`controller_step`). Its inputs are typed: :meth:`step` takes the
+    estimator's :class:`~estimator_core.estimator.EstimatorOutput` and a
+    :class:`DesiredMotion` and refuses anything else, the emulator's truth included."""
+
+    def __init__(self, rig: RigParameters, estimator_constants, params: ControllerParameters,
+                 mode: str = "paper", enabled: bool = True,
+                 compensator: CompensatorParameters | None = None,
+                 table: tuple[np.ndarray, np.ndarray] | None = None):
+        if not isinstance(params, ControllerParameters):
+            raise TypeError("params must be a ControllerParameters")
+        comp = params.compensator or compensator
+        if comp is None:
+            raise ParameterError("a compensator is needed: params.compensator or compensator "
+                                 "(e.g. filters.model_compensator(basis))")
+        self.rig, self.c, self.params = rig, estimator_constants, params
+        self.kernel = kernel_params(params, rig, comp, table,
+                                    mode_switches(mode, enabled, params))
+        self.state = make_controller_state()
+
+    def set_switches(self, mode: str, enabled: bool) -> None:
+        self.kernel.switches[:] = mode_switches(mode, enabled, self.params)
+
+    def step(self, estimate, desired: DesiredMotion) -> ControllerOutput:
+        from .estimator import EstimatorOutput  # the block's input type
+
+        if not isinstance(estimate, EstimatorOutput):
+            raise TypeError("the controller takes the estimator's output (EstimatorOutput), "
+                            f"got {type(estimate).__name__}: it must never see the truth")
+        if not isinstance(desired, DesiredMotion):
+            raise TypeError(f"desired must be a DesiredMotion, got {type(desired).__name__}")
+        gamma = first_mode_gamma(estimate.q, self.c)
+        xi_dot = float(estimate.qd[2])
+        flags = controller_step(self.kernel, self.state, np.ascontiguousarray(estimate.ee),
+                                np.ascontiguousarray(estimate.ee_vel),
+                                np.ascontiguousarray(desired.position, dtype=float),
+                                np.ascontiguousarray(desired.velocity, dtype=float),
+                                np.ascontiguousarray(estimate.drives[:, 0]), xi_dot, gamma,
+                                np.ascontiguousarray(desired.next_command, dtype=float))
+        return ControllerOutput(self.state.corr.copy(), int(flags), xi_dot, gamma)
+
+
+def first_mode_gamma(q: np.ndarray, c) -> np.ndarray:
+    """d q_e1'' / d s'' (2,) of the minimal equations (6) at q (numpy; the closed-loop kernel
+    evaluates the same expression with the estimator's expansion-point basis)."""
+    from .model import input_matrix, mass_matrix, tangent_basis
+
+    Qc, Jc, Rc = tangent_basis(np.ascontiguousarray(q, dtype=float), c)
+    M = mass_matrix(q, c)
+    B = input_matrix(q, c)
+    E = np.array([[1.0, -1.0], [0.0, 0.0]])
+    W = Qc @ np.linalg.solve(Rc.T, E)
+    xi = np.linalg.solve(Jc.T @ M @ Jc, Jc.T @ (B + M @ W))
+    return Jc[2] @ xi - W[2]

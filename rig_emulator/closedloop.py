@@ -1,0 +1,504 @@
+"""The closed loop of Fig. 6, wired in one place: emulated rig -> actuator filters -> DAE UKF
+-> end-effector controller -> drive commands.
+
+Per sample k (t_k -> t_{k+1}):
+1. command = feedforward(k) + the controller's correction from the previous sample, held
+   within the stroke and the drive limits (a non-finite command is replaced by the
+   feedforward and flagged as a fault);
+2. the emulator integrates the sample and reads its sensors at t_{k+1};
+3. the estimator (both filters) processes that reading;
+4. the controller compares the estimate with the desired motion at t_{k+1} and computes the
+   correction of command k+1.
+The controller sees the estimator's outputs only (the truth stays in the emulator's arrays).
+
+:func:`closed_loop_batch_into` runs N samples of this in one compiled call (no reference
+counting, preallocated outputs); :class:`ClosedLoop` is the block the offline CLI and the
+real-time service drive with the same kernels.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import NamedTuple
+
+import numpy as np
+
+from estimator_core._jit import njit, njit_borrowing
+from estimator_core.controller import FLAG_NONFINITE as FLAG_NONF
+from estimator_core.controller import FLAG_SATURATED as FLAG_SAT
+from estimator_core.controller import FLAG_SINGULAR as FLAG_SING
+from estimator_core.controller import (
+    ControllerParameters,
+    controller_step,
+    kernel_params,
+    make_controller_state,
+    mode_switches,
+)
+from estimator_core.estimator import (
+    Estimator,
+    EstimatorBatch,
+    EstimatorParameters,
+    allocate_batch,
+    estimator_sample_into,
+)
+from estimator_core.filters import first_order_step, model_compensator
+from estimator_core.kinematics import feedthrough_table
+from estimator_core.model import input_matrix_into, mass_matrix_into
+from estimator_core.shaping import SHAPER_KINDS, model_shaper, shaped
+from estimator_core.trajectories import Trajectory, feedforward
+
+from .emulator import (
+    EmulatorBatch,
+    EmulatorConfig,
+    RigEmulator,
+    allocate_emulator_batch,
+    emulate_sample_into,
+)
+from .openloop import OpenLoopRun, feedforward_commands
+
+FLAG_FAULT = 8  # a non-finite command was replaced by the feedforward
+
+
+class LoopWork(NamedTuple):
+    """Scratch of the closed-loop kernel."""
+
+    M: np.ndarray  # (f, f)
+    B: np.ndarray  # (f, 2)
+    W: np.ndarray  # (f, 2) Q_c R_c^{-T} E
+    G: np.ndarray  # (m, 2)
+    gamma: np.ndarray  # (2,) input influence on the first elastic coordinate
+    cmd: np.ndarray  # (3, 2) command of the sample
+    kappa: np.ndarray  # (n_gauges,) gauge readings after the gauge high-pass
+    gauge_hp: np.ndarray  # (3,) coefficients of the gauge high-pass
+    gauge_state: np.ndarray  # (n_gauges, 1)
+
+
+class ControlBatch(NamedTuple):
+    """Per-sample outputs of the controller part of :func:`closed_loop_batch_into`."""
+
+    cmd: np.ndarray  # (N, 3, 2) command applied in sample k (s, s', s'')
+    corr: np.ndarray  # (N, 3, 2) correction computed after sample k (for command k+1)
+    flags: np.ndarray  # (N,) int64 status bits (saturated 1, singular 2, non-finite 4, fault 8)
+    xi_dot: np.ndarray  # (N,) estimated first elastic velocity the damping acts on
+
+
+def allocate_control_batch(N: int) -> ControlBatch:
+    return ControlBatch(np.empty((N, 3, 2)), np.empty((N, 3, 2)), np.empty(N, dtype=np.int64),
+                        np.empty(N))
+
+
+@njit
+def first_mode_input_influence(q, Jc, Qc, Rc, Ainv, c, M, B, W, G, gamma):
+    """d q_e1'' / d s'' (2,) of the minimal equations (6) at q: q'' = J xi'' - Q R^{-T} c''
+    with xi'' = (J^T M J)^{-1} J^T (f + B s'' + M Q R^{-T} c''), c'' depending on s'' through
+    E = [[1, -1], [0, 0]]."""
+    f = Jc.shape[0]
+    m = Jc.shape[1]
+    mass_matrix_into(q, c, M)
+    input_matrix_into(q, c, B)
+    y00 = 1.0 / Rc[0, 0]
+    y01 = -y00
+    y10 = -Rc[0, 1] * y00 / Rc[1, 1]
+    y11 = -Rc[0, 1] * y01 / Rc[1, 1]
+    for i in range(f):
+        W[i, 0] = Qc[i, 0] * y00 + Qc[i, 1] * y10
+        W[i, 1] = Qc[i, 0] * y01 + Qc[i, 1] * y11
+    for a in range(m):
+        for col in range(2):
+            acc = 0.0
+            for i in range(f):
+                r = B[i, col]
+                for j in range(f):
+                    r += M[i, j] * W[j, col]
+                acc += Jc[i, a] * r
+            G[a, col] = acc
+    for col in range(2):
+        acc = -W[2, col]
+        for a in range(m):
+            xa = 0.0
+            for b in range(m):
+                xa += Ainv[a, b] * G[b, col]
+            acc += Jc[2, a] * xa
+        gamma[col] = acc
+
+
+@njit_borrowing
+def closed_loop_batch_into(x, normals, uniforms, offset, out_left, out_val, sensor_p, h, n_sub,
+                           drive_mode, drive, c_rig, newton_iter, tol, ew,
+                           xa, Pa, xe, P, b, J, sdd_prev, am, aw, c_est, tun, uw, counts,
+                           kp, cs, lw, ff_cmd, ff_next, p_des, v_des, emu_out, est_out, ctl_out):
+    """N closed-loop samples (see the module docstring). ff_cmd (N, 3, 2) feedforward of
+    samples k, ff_next (N, 3, 2) of samples k+1, p_des, v_des (N, 2) desired end-effector
+    motion at t_{k+1}. Outputs: emulator, estimator and controller batches (preallocated).
+    Returns the number of unconverged emulator closures."""
+    f = J.shape[0]
+    bad = 0
+    cmd = lw.cmd
+    limits_a = kp.values[4]
+    limits_v = kp.values[5]
+    stroke = kp.values[6]
+    for k in range(ff_cmd.shape[0]):
+        fault = 0
+        for i in range(2):
+            for r in range(3):
+                v = ff_cmd[k, r, i] + cs.corr[r, i]
+                if not np.isfinite(v):
+                    v = ff_cmd[k, r, i]
+                    fault = FLAG_FAULT
+                cmd[r, i] = v
+            cmd[0, i] = min(max(cmd[0, i], -stroke), stroke)
+            cmd[1, i] = min(max(cmd[1, i], -limits_v), limits_v)
+            cmd[2, i] = min(max(cmd[2, i], -limits_a), limits_a)
+        for r in range(3):
+            for i in range(2):
+                ctl_out.cmd[k, r, i] = cmd[r, i]
+        if not emulate_sample_into(x, cmd, normals[k], uniforms[k], offset, out_left, out_val,
+                                   sensor_p, h, n_sub, drive_mode, drive, c_rig, newton_iter,
+                                   tol, ew, k, emu_out.q, emu_out.qd, emu_out.s, emu_out.sd,
+                                   emu_out.sdd, emu_out.force, emu_out.ee, emu_out.ee_vel,
+                                   emu_out.kappa, emu_out.work, emu_out.residual,
+                                   emu_out.s_meas, emu_out.kappa_meas):
+            bad += 1
+        kap = lw.kappa
+        for g in range(kap.shape[0]):
+            kap[g] = first_order_step(lw.gauge_hp, lw.gauge_state[g], emu_out.kappa_meas[k, g])
+        estimator_sample_into(k, xa, Pa, xe, P, b, J, sdd_prev, emu_out.s_meas[k], kap, am, aw,
+                              c_est, tun, uw, counts, est_out)
+        first_mode_input_influence(xe[:f], J, uw.Qf[:, :2], uw.Rc, uw.rw.Ainv, c_est, lw.M,
+                                   lw.B, lw.W, lw.G, lw.gamma)
+        xi_dot = xe[f + 2]
+        ctl_out.xi_dot[k] = xi_dot
+        flags = controller_step(kp, cs, est_out.ee[k], est_out.ee_vel[k], p_des[k], v_des[k],
+                                xa[:, 0], xi_dot, lw.gamma, ff_next[k])
+        for r in range(3):
+            for i in range(2):
+                ctl_out.corr[k, r, i] = cs.corr[r, i]
+        ctl_out.flags[k] = flags | fault
+    return bad
+
+
+@dataclass(frozen=True)
+class ClosedLoopConfig:
+    """Everything one closed-loop run needs (the blocks' own parameter objects)."""
+
+    emulator: EmulatorConfig = field(default_factory=EmulatorConfig)
+    estimator: EstimatorParameters = field(default_factory=EstimatorParameters)
+    controller: ControllerParameters = field(default_factory=ControllerParameters)
+    mode: str = "off"
+    shaper: str = "none"
+
+    def __post_init__(self) -> None:
+        mode_switches(self.mode, True, self.controller)  # validates the mode
+        if self.shaper not in SHAPER_KINDS:
+            raise ValueError(f"shaper must be one of {SHAPER_KINDS}, got {self.shaper!r}")
+
+
+class ClosedLoop:
+    """Block diagram of Fig. 6 with explicit state: emulator, estimator, controller.
+
+    Drive it with :meth:`start` (a trajectory), then :meth:`advance` (N samples); switch the
+    controller with :meth:`set_controller` and retune it with :meth:`set_parameters` between
+    calls (they take effect at the next sample boundary).
+    """
+
+    def __init__(self, config: ClosedLoopConfig, rng: np.random.Generator,
+                 ee_start: tuple[float, float]):
+        self.config = config
+        self.rig = config.emulator.rig
+        self.emulator = RigEmulator(config.emulator, rng, ee_start=ee_start)
+        self.estimator = Estimator(self.rig, config.estimator)
+        self.initial_measurement = self.emulator.measure()
+        self.estimator.reset(self.initial_measurement.s)
+        self.compensator = (config.controller.compensator
+                            or model_compensator(self.estimator.basis))
+        self.params = config.controller
+        self.mode = config.mode
+        self.enabled = config.mode != "off"
+        self.state = make_controller_state()
+        self._table = None
+        self._kp = kernel_params(self.params, self.rig, self.compensator, None,
+                                 mode_switches(self.mode, self.enabled, self.params))
+        f, m = self.estimator.f, self.estimator.f - 2
+        ng = self.estimator.c.C_kappa.shape[0]
+        gauge_coef = np.ascontiguousarray(self.params.highpass.coefficients(self.rig.T).gauge)
+        self._lw = LoopWork(np.zeros((f, f)), np.zeros((f, 2)), np.zeros((f, 2)),
+                            np.zeros((m, 2)), np.zeros(2), np.zeros((3, 2)), np.zeros(ng),
+                            gauge_coef, np.zeros((ng, 1)))
+        self._ff = None
+        self._k_ff = 0
+
+    # -- commands ------------------------------------------------------------------------
+    def set_controller(self, enabled: bool, mode: str | None = None) -> None:
+        """Switch on/off (bumpless) and optionally change the mode; validated first."""
+        mode = self.mode if mode is None else mode
+        sw = mode_switches(mode, enabled, self.params)
+        self._kp.switches[:] = sw
+        self.mode, self.enabled = mode, bool(enabled) and mode != "off"
+
+    def set_parameters(self, params: ControllerParameters) -> None:
+        """New gains/corners (already validated by ControllerParameters); the filter states
+        carry on."""
+        comp = params.compensator or self.compensator
+        kp = kernel_params(params, self.rig, comp, self._table,
+                           mode_switches(self.mode, self.enabled, params))
+        for old, new in zip(self._kp, kp, strict=True):
+            if old.shape != new.shape:
+                self._kp = kp
+                break
+            old[...] = new
+        self.params, self.compensator = params, comp
+
+    def start(self, trajectory: Trajectory) -> Trajectory:
+        """Use ``trajectory`` (shaped by the configured shaper) from the next sample on.
+        Returns the trajectory actually commanded."""
+        traj = trajectory
+        if self.config.shaper != "none":
+            end = np.asarray(trajectory.end_point, dtype=float)
+            traj = shaped(trajectory, model_shaper(self.config.shaper, self.estimator.basis,
+                                                   tuple(end)))
+        ff = feedforward(self.rig, traj, self.rig.T)
+        self._table = feedthrough_table(self.rig, traj)
+        self.set_parameters(self.params)
+        self._ff = ff
+        self._cmds = np.concatenate([feedforward_commands(ff),
+                                     np.stack([ff.s_d, ff.sd_d, ff.sdd_d], axis=1)[-1:]])
+        self._cmds[-1, 1:] = 0.0  # at rest after the last sample
+        self._k_ff = 0
+        return traj
+
+    # -- stepping ------------------------------------------------------------------------
+    def advance(self, n: int) -> tuple[EmulatorBatch, EstimatorBatch, ControlBatch, np.ndarray,
+                                       np.ndarray]:
+        """Run n samples. Past the end of the trajectory the last pose is held. Returns the
+        three batches and the desired position and velocity (n, 2) at t_{k+1}."""
+        if self._ff is None:
+            raise RuntimeError("call start() with a trajectory first")
+        ff = self._ff
+        last = ff.t.size - 1
+        idx = np.minimum(self._k_ff + np.arange(n + 1), last)
+        cmds = self._cmds[np.minimum(idx, self._cmds.shape[0] - 1)]
+        ff_cmd = np.ascontiguousarray(cmds[:-1])
+        ff_next = np.ascontiguousarray(cmds[1:])
+        p_des = np.ascontiguousarray(ff.ee_des[idx[1:]])
+        v_des = np.ascontiguousarray(ff.ee_vel_des[idx[1:]])
+        emu, est, cs = self.emulator, self.estimator, self.state
+        normals, uniforms = emu._noise.take(n)
+        f_rig = emu.c.phi_J.shape[0] + 2
+        emu_out = allocate_emulator_batch(n, f_rig, emu.c.C_kappa.shape[0])
+        est_out = allocate_batch(n, est.f, est.c.C_kappa.shape[0], est.n_used)
+        ctl_out = allocate_control_batch(n)
+        x = emu._x
+        cfg = emu.config
+        bad = closed_loop_batch_into(
+            x, normals, uniforms, emu._offset, emu._out_left, emu._out_val, emu._sensor_p,
+            emu.T / emu.substeps, emu.substeps, emu._drive_mode, emu._drive, emu.c,
+            cfg.newton_iterations, cfg.closure_tolerance, emu._work,
+            est.xa, est.Pa, est.x, est.P, est.b, est.J, est.sdd_prev, est._am, est._aw, est.c,
+            est.tuning, est._w, est.counts, self._kp, cs, self._lw, ff_cmd, ff_next, p_des,
+            v_des, emu_out, est_out, ctl_out)
+        emu._k += n
+        emu._bad = getattr(emu, "_bad", 0) + int(bad)
+        self._k_ff += n
+        return emu_out, est_out, ctl_out, p_des, v_des
+
+
+SETTLE_HOLD_S = 60.0  # hold appended for the settling time
+SETTLE_BAND = 1e-3  # m
+
+
+@dataclass(frozen=True, eq=False)
+class ClosedLoopRun:
+    """One closed-loop run: the trajectory part as an :class:`OpenLoopRun` (samples 0..N, the
+    same fields as an open-loop run, ``s_cmd`` the commands actually applied) with the in-loop
+    estimates, and light arrays over the trajectory plus the extra hold (index 0: at rest
+    before the first command)."""
+
+    config: ClosedLoopConfig
+    trajectory: Trajectory  # as commanded (shaped if a shaper is on)
+    base_trajectory: Trajectory
+    open_run: OpenLoopRun  # samples 0..n_trajectory
+    estimates: EstimatorBatch  # in-loop estimates of samples 1..n_trajectory
+    estimator_counters: dict
+    initial_ee: np.ndarray
+    initial_cov: np.ndarray
+    t: np.ndarray  # (N+1,) trajectory and extra hold
+    n_trajectory: int
+    ee_des: np.ndarray
+    ee_true: np.ndarray
+    ee_est: np.ndarray
+    cmd: np.ndarray  # (N+1, 3, 2) command applied from t_k (last row repeated)
+    corr: np.ndarray  # (N+1, 3, 2) correction in the command of sample k
+    flags: np.ndarray  # (N+1,)
+    residual: np.ndarray
+    estimator_residual: np.ndarray
+    newton_nonconverged: int
+    wall_s: float
+
+    def metrics(self) -> dict:
+        traj = self.base_trajectory
+        t_end = float(self.trajectory.motion_end)  # includes the shaper's delay
+        t_end_base = float(traj.motion_end)
+        err = np.linalg.norm(self.ee_true - self.ee_des, axis=1)
+        in_traj = slice(0, self.n_trajectory + 1)
+        win = self.t <= t_end_base + 1.0 + 1e-12
+        p_end = np.asarray(traj.end_point, dtype=float)
+        dev_end = np.linalg.norm(self.ee_true - p_end, axis=1)
+        after = self.t >= t_end - 1e-12
+        residual = float(np.max(dev_end[after])) if np.any(after) else 0.0
+        after_base = self.t >= t_end_base - 1e-12
+        outside = np.nonzero(after_base & (err > SETTLE_BAND))[0]
+        if outside.size == 0:
+            settling = 0.0
+        elif outside[-1] == self.t.size - 1:
+            settling = None
+        else:
+            settling = float(self.t[outside[-1] + 1] - t_end_base)
+        finite = bool(np.all(np.isfinite(self.ee_true)) and np.all(np.isfinite(self.ee_est)))
+        diverged = (not finite) or float(np.max(err)) > 0.5
+        est_err = np.linalg.norm(self.ee_est - self.ee_true, axis=1)
+        duration = float(self.t[self.n_trajectory] - self.t[0])
+        return {
+            "duration_s": duration,
+            "steps": int(self.n_trajectory),
+            "tracking_error_rms_mm": 1e3 * float(np.sqrt(np.mean(err[in_traj] ** 2))),
+            "tracking_error_max_mm": 1e3 * float(np.max(err[in_traj])),
+            "tracking_rms_mm": 1e3 * float(np.sqrt(np.mean(err[win] ** 2))),
+            "overshoot_mm": 1e3 * float(np.max(dev_end[in_traj][after_base[in_traj]]))
+            if np.any(after_base[in_traj]) else 0.0,
+            "settling_time_s": settling,
+            "residual_mm": 1e3 * residual,
+            "correction_max_mm": 1e3 * float(np.max(np.abs(self.corr[:, 0, :]))),
+            "correction_velocity_max": float(np.max(np.abs(self.corr[:, 1, :]))),
+            "correction_acceleration_max": float(np.max(np.abs(self.corr[:, 2, :]))),
+            "command_saturated_samples": int(np.count_nonzero(self.flags & FLAG_SAT)),
+            "feedthrough_singular_samples": int(np.count_nonzero(self.flags & FLAG_SING)),
+            "fault_samples": int(np.count_nonzero(self.flags & (FLAG_FAULT | FLAG_NONF))),
+            "diverged": bool(diverged),
+            "ee_est_error_rms_mm": 1e3 * float(np.sqrt(np.mean(est_err[in_traj] ** 2))),
+            "constraint_residual_max": float(np.max(self.residual)),
+            "estimator_residual_max": float(np.max(self.estimator_residual)),
+            "newton_nonconverged": int(self.newton_nonconverged),
+            "wall_s": self.wall_s,
+            "real_time_factor": (float(self.t[-1] - self.t[0]) / self.wall_s
+                                 if self.wall_s > 0 else float("inf")),
+        }
+
+
+def simulate_closed_loop(trajectory: Trajectory, config: ClosedLoopConfig,
+                         rng: np.random.Generator, extra_hold: float = SETTLE_HOLD_S,
+                         chunk: int = 8000) -> ClosedLoopRun:
+    """Start at rest at the trajectory's first point, run the closed loop over the trajectory
+    and ``extra_hold`` seconds of holding its end."""
+    if not (np.isfinite(extra_hold) and extra_hold >= 0):
+        raise ValueError(f"extra_hold must be finite and >= 0 s, got {extra_hold!r}")
+    loop = ClosedLoop(config, rng, tuple(np.asarray(trajectory.start_point, dtype=float)))
+    traj = loop.start(trajectory)
+    ff = loop._ff
+    n_traj = ff.t.size - 1
+    n_total = n_traj + int(round(extra_hold / loop.rig.T))
+    emu, est = loop.emulator, loop.estimator
+    truth0, meas0 = emu.truth(), loop.initial_measurement
+    t0 = time.perf_counter()
+    e, s, c, p_des, _ = loop.advance(n_traj)
+    light = {k: [v] for k, v in (("ee_true", e.ee), ("ee_est", s.ee), ("cmd", c.cmd),
+                                 ("corr", c.corr), ("flags", c.flags), ("res", e.residual),
+                                 ("eres", s.residual), ("p_des", p_des))}
+    done = n_traj
+    while done < n_total:
+        n = min(chunk, n_total - done)
+        e2, s2, c2, p2, _ = loop.advance(n)
+        for k, v in (("ee_true", e2.ee), ("ee_est", s2.ee), ("cmd", c2.cmd), ("corr", c2.corr),
+                     ("flags", c2.flags), ("res", e2.residual), ("eres", s2.residual),
+                     ("p_des", p2)):
+            light[k].append(v)
+        done += n
+    wall = time.perf_counter() - t0
+    cat = {k: np.concatenate(v) for k, v in light.items()}
+
+    def first(a0, a):
+        return np.concatenate([np.asarray(a0, dtype=float)[None], a], axis=0)
+
+    open_run = OpenLoopRun(
+        config=config.emulator, trajectory=traj, ff=ff, t=ff.t.copy(),
+        s_cmd=first(ff.s_d[0], c.cmd[:, 0, :]), s=first(truth0.s, e.s),
+        sd=first(truth0.sd, e.sd), s_meas=first(meas0.s, e.s_meas),
+        ee_true=first(truth0.ee, e.ee), ee_vel_true=first(truth0.ee_vel, e.ee_vel),
+        q=first(truth0.q, e.q), qd=first(truth0.qd, e.qd), kappa_true=first(truth0.kappa, e.kappa),
+        kappa_meas=first(meas0.kappa, e.kappa_meas),
+        residual=np.concatenate([[truth0.residual], e.residual]),
+        newton_nonconverged=int(getattr(emu, "_bad", 0)),
+        work=np.concatenate([[0.0], e.work]),
+        drive_force=first(e.force[0] if n_traj else np.zeros(2), e.force), wall_s=wall)
+    return ClosedLoopRun(
+        config=config, trajectory=traj, base_trajectory=trajectory, open_run=open_run,
+        estimates=s, estimator_counters=est.counters._asdict(),
+        initial_ee=est.initial_ee.copy(), initial_cov=est.initial_ee_cov.copy(),
+        t=np.arange(n_total + 1) * loop.rig.T, n_trajectory=n_traj,
+        ee_des=first(ff.ee_des[0], cat["p_des"]), ee_true=first(truth0.ee, cat["ee_true"]),
+        ee_est=first(est.initial_ee, cat["ee_est"]),
+        cmd=np.concatenate([cat["cmd"], cat["cmd"][-1:]]),
+        corr=first(np.zeros((3, 2)), cat["corr"]),
+        flags=first(0, cat["flags"]).astype(np.int64),
+        residual=first(truth0.residual, cat["res"]),
+        estimator_residual=first(0.0, cat["eres"]),
+        newton_nonconverged=int(getattr(emu, "_bad", 0)), wall_s=wall)
+
+
+STABILITY_P = (1.0, 5.0, 10.0, 20.0)  # s^-2, the issue's grid
+STABILITY_D = (5.0, 10.0, 20.0, 40.0)  # s^-1
+
+
+def decay_ratio(run: ClosedLoopRun, window_s: float = 2.0) -> float:
+    """Largest tracking error over the last ``window_s`` of the run divided by the largest over
+    the first ``window_s`` after the motion (< 1: the response decays)."""
+    err = np.linalg.norm(run.ee_true - run.ee_des, axis=1)
+    t_end = float(run.trajectory.motion_end)
+    early = (run.t >= t_end) & (run.t < t_end + window_s)
+    late = run.t >= run.t[-1] - window_s
+    if not (np.any(early) and np.any(late)) or not np.all(np.isfinite(err)):
+        return float("inf")
+    return float(np.max(err[late]) / max(float(np.max(err[early])), 1e-12))
+
+
+def is_stable(run: ClosedLoopRun, window_s: float = 2.0) -> bool:
+    """Stable: finite, never saturated or faulted, and the tracking error over the last
+    ``window_s`` of the run is below 1 mm or below its level in the first ``window_s`` after
+    the motion (a decaying response; the open loop, with its 0.7 % damped mode, passes)."""
+    m = run.metrics()
+    if m["diverged"] or m["fault_samples"] or m["command_saturated_samples"]:
+        return False
+    err = np.linalg.norm(run.ee_true - run.ee_des, axis=1)
+    late = run.t >= run.t[-1] - window_s
+    return float(np.max(err[late])) < SETTLE_BAND or decay_ratio(run, window_s) < 1.0
+
+
+def stability_map(trajectory: Trajectory, config: ClosedLoopConfig, seed: int = 0,
+                  P_values=STABILITY_P, D_values=STABILITY_D, hold: float = 20.0) -> dict:
+    """The PD gain map of issue 4: for every (P, D), stable or not, tracking_rms_mm,
+    residual_mm and the largest corrections, plus the default gains without G_c (the paper:
+    "it destabilizes the system")."""
+    rows = []
+
+    def one(params: ControllerParameters) -> dict:
+        cfg = ClosedLoopConfig(emulator=config.emulator, estimator=config.estimator,
+                               controller=params, mode=config.mode, shaper=config.shaper)
+        run = simulate_closed_loop(trajectory, cfg, np.random.default_rng(seed),
+                                   extra_hold=hold)
+        m = run.metrics()
+        return {"P": params.P, "D": params.D, "K": params.K,
+                "compensation": params.compensation, "stable": is_stable(run),
+                "decay_ratio": decay_ratio(run),
+                "tracking_rms_mm": m["tracking_rms_mm"], "residual_mm": m["residual_mm"],
+                "settling_time_s": m["settling_time_s"],
+                "correction_max_mm": m["correction_max_mm"],
+                "correction_acceleration_max": m["correction_acceleration_max"],
+                "command_saturated_samples": m["command_saturated_samples"]}
+
+    base = config.controller
+    for P in P_values:
+        for D in D_values:
+            rows.append(one(replace(base, P=P, D=D, explore=True)))
+    no_gc = one(replace(base, compensation=False))
+    return {"mode": config.mode, "seed": seed, "hold_s": hold, "grid": rows,
+            "without_compensation": no_gc}
