@@ -12,12 +12,13 @@ Per sample, from the estimate of that sample (never the truth) and the desired m
 4. modal damping: a_dmp = -K gamma (gamma^T gamma)^{-1} xi'_1 with gamma the first-mode input
    influence of the drive accelerations (xi''_1 = ... + gamma^T s''), so the loop adds K to
    2 zeta_1 omega_1 of the first mode;
-5. a_c = a_pd + a_dmp while enabled (in mode ``damping`` the return law below is added, or
-   the integrated damping accelerations would drift); when disabled a critically damped return
-   a_c = -w_r^2 s_c - 2 w_r s_c' brings the corrections back to zero (tau_off = 6.64 / w_r to
-   1 % of the start); a_c is high-passed, limited and integrated into s_c, s_c' (exactly, for a
-   constant a_c over the sample). The filters run in both states, so switching on continues
-   from the current state (bumpless).
+5. a_c = HP(a_pd + a_dmp) while enabled (in mode ``damping`` the return law below is added, or
+   the integrated damping accelerations would drift); when disabled, or for a sample with a
+   non-finite input, the critically damped return a_c = -w_r^2 s_c - 2 w_r s_c' (not
+   high-passed) brings the corrections back to zero (tau_off = 6.64 / w_r to 1 % of a start
+   from rest); a_c is limited and integrated into s_c, s_c' (exactly, for a constant a_c over
+   the sample). The filters keep their state across on/off, so switching on continues from the
+   current state (bumpless).
 
 The kernels are allocation-free and return no arrays (they run below the reference-count-free
 closed-loop entry point).
@@ -99,7 +100,7 @@ class ControllerParameters:
             raise ParameterError("controller P and D must be > 0")
         object.__setattr__(self, "K", _bounded("damping gain K", self.K, *K_BOUNDS, "s^-1"))
         object.__setattr__(self, "return_frequency_hz",
-                           _bounded("return frequency", self.return_frequency_hz,
+                           _bounded("return_frequency_hz", self.return_frequency_hz,
                                     *RETURN_BOUNDS_HZ, "Hz"))
         if self.feedthrough not in FEEDTHROUGH_SOURCES:
             raise ParameterError(f"feedthrough must be one of {FEEDTHROUGH_SOURCES}, "
@@ -258,13 +259,24 @@ def controller_step(kp, cs, p_est, v_est, p_des, v_des, s_est, xi_dot, gamma, cm
     T = v[_T]
     flags = 0
     sc = cs.scratch
+    # a non-finite input must not reach the filter states: flag it, hold the filters and
+    # fall back to the return law for this sample
+    inputs_ok = np.isfinite(xi_dot) and np.isfinite(gamma[0]) and np.isfinite(gamma[1])
+    for i in range(2):
+        if not (np.isfinite(p_est[i]) and np.isfinite(v_est[i]) and np.isfinite(p_des[i])
+                and np.isfinite(v_des[i]) and np.isfinite(s_est[i])):
+            inputs_ok = False
+    if not inputs_ok:
+        flags |= FLAG_NONFINITE
     # 1-2: PD demand on the end-effector error, velocity error high-passed, G_c on the signals
     for i in range(2):
-        e = p_des[i] - p_est[i]
-        ed = first_order_step(kp.hp_vel, cs.hp_vel[i], v_des[i] - v_est[i])
-        u = v[_P] * e + v[_D] * ed
-        if sw[SW_COMPENSATION]:
-            u = biquad_step(kp.gc, cs.gc[i], u)
+        u = 0.0
+        if inputs_ok:
+            e = p_des[i] - p_est[i]
+            ed = first_order_step(kp.hp_vel, cs.hp_vel[i], v_des[i] - v_est[i])
+            u = v[_P] * e + v[_D] * ed
+            if sw[SW_COMPENSATION]:
+                u = biquad_step(kp.gc, cs.gc[i], u)
         sc[i] = u
     # 3: through D_r^{-1} at the estimated drive positions
     D = cs.scratch[2:6].reshape((2, 2))
@@ -278,40 +290,57 @@ def controller_step(kp, cs, p_est, v_est, p_des, v_des, s_est, xi_dot, gamma, cm
         cond = (np.inf if det_ == 0.0 else
                 (frob2 + np.sqrt(max(frob2 * frob2 - 4.0 * det_ * det_, 0.0)))
                 / (2.0 * abs(det_)))
-    else:
+    elif inputs_ok:
         cond = rigid_feedthrough_into(s_est, v[_X10], v[_X20], v[_LJ], v[_L2], v[_L], D)
+    else:
+        cond = np.inf
     a_pd0 = 0.0
     a_pd1 = 0.0
-    if not cond <= v[_COND]:
+    if not inputs_ok:
+        pass
+    elif not cond <= v[_COND]:
         flags |= FLAG_SINGULAR
     else:
         det_ = D[0, 0] * D[1, 1] - D[0, 1] * D[1, 0]
         a_pd0 = (D[1, 1] * sc[0] - D[0, 1] * sc[1]) / det_
         a_pd1 = (-D[1, 0] * sc[0] + D[0, 0] * sc[1]) / det_
     # 4: modal damping through the first mode's input influence
+    # direction: the drive acceleration that moves the rigid end-effector least per unit of
+    # modal effect, a = W gamma / (gamma^T W gamma) with W = (D_r^T D_r)^{-1}
     a_d0 = 0.0
     a_d1 = 0.0
-    g2 = gamma[0] * gamma[0] + gamma[1] * gamma[1]
-    if g2 > 0.0 and np.isfinite(xi_dot):
+    w0 = gamma[0]
+    w1 = gamma[1]
+    if cond <= v[_COND]:
+        m00 = D[0, 0] * D[0, 0] + D[1, 0] * D[1, 0]
+        m01 = D[0, 0] * D[0, 1] + D[1, 0] * D[1, 1]
+        m11 = D[0, 1] * D[0, 1] + D[1, 1] * D[1, 1]
+        dm = m00 * m11 - m01 * m01
+        w0 = (m11 * gamma[0] - m01 * gamma[1]) / dm
+        w1 = (-m01 * gamma[0] + m00 * gamma[1]) / dm
+    g2 = gamma[0] * w0 + gamma[1] * w1
+    if inputs_ok and g2 > 0.0:
         fac = -v[_K] * xi_dot / g2
-        a_d0 = fac * gamma[0]
-        a_d1 = fac * gamma[1]
+        a_d0 = fac * w0
+        a_d1 = fac * w1
     # 5: switch, high-pass, limit, integrate
     corr = cs.corr
     wr = v[_WR]
     for i in range(2):
+        # the feedback part is high-passed; the return law is not (it must reach zero)
         ret = -wr * wr * corr[0, i] - 2.0 * wr * corr[1, i]
-        if sw[SW_ENABLED]:
-            a = 0.0
-            if sw[SW_PAPER]:
-                a += a_pd0 if i == 0 else a_pd1
-            else:
+        fb = 0.0
+        if sw[SW_PAPER]:
+            fb += a_pd0 if i == 0 else a_pd1
+        if sw[SW_DAMPING]:
+            fb += a_d0 if i == 0 else a_d1
+        if sw[SW_ENABLED] and inputs_ok:
+            a = first_order_step(kp.hp_acc, cs.hp_acc[i], fb)
+            if not sw[SW_PAPER]:
                 a += ret  # damping alone: nothing else holds s_c, so it leaks back to zero
-            if sw[SW_DAMPING]:
-                a += a_d0 if i == 0 else a_d1
         else:
+            first_order_step(kp.hp_acc, cs.hp_acc[i], 0.0)  # the filter relaxes while off
             a = ret
-        a = first_order_step(kp.hp_acc, cs.hp_acc[i], a)
         if not np.isfinite(a):
             flags |= FLAG_NONFINITE
             a = 0.0

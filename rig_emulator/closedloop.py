@@ -45,7 +45,7 @@ from estimator_core.estimator import (
 from estimator_core.filters import first_order_step, model_compensator
 from estimator_core.kinematics import feedthrough_table
 from estimator_core.model import input_matrix_into, mass_matrix_into
-from estimator_core.shaping import SHAPER_KINDS, model_shaper, shaped
+from estimator_core.shaping import SHAPER_KINDS, Shaper, model_shaper, shaped
 from estimator_core.trajectories import Trajectory, feedforward
 
 from .emulator import (
@@ -237,8 +237,10 @@ class ClosedLoop:
         self.mode, self.enabled = mode, bool(enabled) and mode != "off"
 
     def set_parameters(self, params: ControllerParameters) -> None:
-        """New gains/corners (already validated by ControllerParameters); the filter states
-        carry on."""
+        """New gains/corners (validated by ControllerParameters); the filter states carry on."""
+        if not isinstance(params, ControllerParameters):
+            raise TypeError(f"params must be a ControllerParameters (validated), got "
+                            f"{type(params).__name__}")
         comp = params.compensator or self.compensator
         kp = kernel_params(params, self.rig, comp, self._table,
                            mode_switches(self.mode, self.enabled, params))
@@ -249,14 +251,25 @@ class ClosedLoop:
             old[...] = new
         self.params, self.compensator = params, comp
 
+    def shaper_for(self, trajectory: Trajectory) -> Shaper:
+        """The configured shaper for the model's first mode at the trajectory's end pose; with
+        modal damping switched on, for the damped mode (2 zeta omega + K): a shaper tuned
+        to the open-loop 0.7 % damping would cancel a vibration the damping already removes
+        and leave its own second impulse's response instead."""
+        end = tuple(np.asarray(trajectory.end_point, dtype=float))
+        base = model_shaper(self.config.shaper, self.estimator.basis, end)
+        if not (self.enabled and self.mode in ("damping", "paper+damping")):
+            return base
+        w = 2.0 * np.pi * base.frequency_hz
+        zeta = min(base.damping_ratio + self.params.K / (2.0 * w), 0.9)
+        return Shaper(base.kind, base.frequency_hz, zeta)
+
     def start(self, trajectory: Trajectory) -> Trajectory:
         """Use ``trajectory`` (shaped by the configured shaper) from the next sample on.
         Returns the trajectory actually commanded."""
         traj = trajectory
         if self.config.shaper != "none":
-            end = np.asarray(trajectory.end_point, dtype=float)
-            traj = shaped(trajectory, model_shaper(self.config.shaper, self.estimator.basis,
-                                                   tuple(end)))
+            traj = shaped(trajectory, self.shaper_for(trajectory))
         ff = feedforward(self.rig, traj, self.rig.T)
         self._table = feedthrough_table(self.rig, traj)
         self.set_parameters(self.params)

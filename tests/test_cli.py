@@ -14,8 +14,8 @@ import pytest
 from server.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
-SHORT = ["--hold", "0.2", "--settle-hold", "0"]  # a short run where the defaults are not
-# what is tested (no 60 s settling hold)
+SHORT = ["--hold", "0.2"]  # a short run where the defaults are not what is tested
+NO_SETTLE = ["--settle-hold", "0"]  # simulate without the 60 s settling hold
 FAST = ["--drives", "ideal", "--sensors", "clean", "--settle-hold", "0"]
 METRIC_KEYS = {"duration_s", "steps", "tracking_error_rms_mm", "tracking_error_max_mm",
                "overshoot_mm", "constraint_residual_max", "wall_s", "real_time_factor"}
@@ -94,7 +94,7 @@ def test_simulate_default_line_figures(default_line_run):
 
 def test_simulate_record_writes_one_row_per_sample(capsys, tmp_path):
     path = tmp_path / "run.csv"
-    r = run_json(capsys, "simulate", *SHORT, "--record", str(path), "--seed", "3")
+    r = run_json(capsys, "simulate", *SHORT, *NO_SETTLE, "--record", str(path), "--seed", "3")
     assert r["config"]["record"] == str(path)
     assert not (tmp_path / "run.csv.part").exists()
     with path.open(newline="") as fh:

@@ -160,20 +160,32 @@ def test_nearest_table_entry_picks_the_nearest_pose():
 
 NOT_NUMBERS = ["5", None, True, False, [5.0], complex(1.0, 0.0)]
 NON_FINITE = [math.nan, math.inf, -math.inf]
+RETURN_BOUNDS = (0.05, 5.0)  # Hz, documented range of the return frequency
 
+
+def _range(bounds) -> str:
+    return f"[{bounds[0]:g}, {bounds[1]:g}]"
+
+
+def _outside(bounds) -> list[float]:
+    lo, hi = bounds
+    return [lo - 1e-3 * max(1.0, abs(lo)), hi + 1e-3 * max(1.0, abs(hi)), -1.0, 1e9]
+
+
+_FLAGS = [f.name for f in dataclasses.fields(ControllerParameters)
+          if f.name in ("compensation", "explore")]
 BAD_VALUES = (
-    [("P", v, ("P", "[0.5, 20]", "s^-2")) for v in
-     [-1.0, 0.0, 0.49, 20.01, 1e9, *NON_FINITE, *NOT_NUMBERS]]
-    + [("D", v, ("D", "[2, 40]", "s^-1")) for v in
-       [-20.0, 0.0, 1.99, 40.5, *NON_FINITE, *NOT_NUMBERS]]
-    + [("K", v, ("K", "[0, 20]", "s^-1")) for v in
-       [-0.1, 20.01, *NON_FINITE, *NOT_NUMBERS]]
-    + [("return_frequency_hz", v, ("return frequency", "[0.05, 5]", "Hz")) for v in
-       [0.0, 0.049, 5.01, -0.5, *NON_FINITE, *NOT_NUMBERS]]
+    [("P", v, ("P", _range(P_BOUNDS), "s^-2")) for v in
+     [*_outside(P_BOUNDS), 0.0, *NON_FINITE, *NOT_NUMBERS]]
+    + [("D", v, ("D", _range(D_BOUNDS), "s^-1")) for v in
+       [*_outside(D_BOUNDS), 0.0, *NON_FINITE, *NOT_NUMBERS]]
+    + [("K", v, ("K", _range(K_BOUNDS), "s^-1")) for v in
+       [*_outside(K_BOUNDS), *NON_FINITE, *NOT_NUMBERS]]
+    + [("return_frequency_hz", v, ("return_frequency_hz", _range(RETURN_BOUNDS), "Hz")) for v in
+       [*_outside(RETURN_BOUNDS), 0.0, *NON_FINITE, *NOT_NUMBERS]]
     + [("feedthrough", v, ("feedthrough", "'exact'", "'table'")) for v in
        ["Exact", "", "tables", None, 1, ["exact"]]]
-    + [("compensation", v, ("compensation", "True or False")) for v in
-       [1, 0, "True", None, 1.0]]
+    + [(flag, v, (flag, "True or False")) for flag in _FLAGS for v in [1, 0, "True", None, 1.0]]
 )
 
 
@@ -196,12 +208,25 @@ def test_parameters_refuse_other_wrong_fields(name, value):
 
 
 @pytest.mark.parametrize("name,bounds", [("P", P_BOUNDS), ("D", D_BOUNDS), ("K", K_BOUNDS),
-                                         ("return_frequency_hz", (0.05, 5.0))])
+                                         ("return_frequency_hz", RETURN_BOUNDS)])
 def test_parameters_accept_the_bounds_and_numpy_numbers(name, bounds):
     for v in (*bounds, np.float64(bounds[1]), np.int64(math.ceil(bounds[0]))):
         p = ControllerParameters(**{name: v})
         assert type(getattr(p, name)) is float
         assert getattr(p, name) == float(v)
+
+
+def test_explore_widens_only_P_and_D():
+    if "explore" not in _FLAGS:
+        pytest.skip("ControllerParameters has no explore flag")
+    p = ControllerParameters(P=100.0, D=150.0, explore=True)
+    assert (p.P, p.D) == (100.0, 150.0)
+    for bad in (dict(P=0.0), dict(D=0.0), dict(P=-1.0), dict(D=1e4), dict(P=math.nan),
+                dict(K=K_BOUNDS[1] + 1.0), dict(return_frequency_hz=0.0)):
+        with pytest.raises(ParameterError):
+            ControllerParameters(explore=True, **bad)
+    with pytest.raises(ParameterError):
+        ControllerParameters(P=100.0)  # outside the validated set without explore
 
 
 def test_parameters_are_frozen():
@@ -290,9 +315,12 @@ def test_singular_feedthrough_is_flagged_and_not_inverted(blocks, k):
     ctl = _controller(blocks, "paper")
     desired = _desired(blocks.estimate.ee + np.array([0.01, -0.01]), (0.05, 0.05),
                        cmd=blocks.hold)
+    # a non-finite drive estimate is flagged as a non-finite input, a finite singular pose as
+    # singular; neither is inverted
+    expected = FLAG_SINGULAR if np.all(np.isfinite(s)) else FLAG_NONFINITE
     for _ in range(50):
         out = ctl.step(estimate, desired)
-        assert out.flags & FLAG_SINGULAR
+        assert out.flags & expected
         assert np.all(np.isfinite(out.correction))
         assert not out.correction.any()  # no PD correction through a singular D_r
     assert np.all(np.isfinite(ctl.state.gc)) and np.all(np.isfinite(ctl.state.hp_acc))
@@ -389,10 +417,13 @@ def test_huge_error_is_saturated_within_stroke_and_drive_limits(blocks, cmd):
     assert not flags & FLAG_NONFINITE
 
 
-def test_corrections_return_to_zero_after_saturation(blocks):
+@pytest.mark.parametrize("acceleration_hz", [HighPassParameters().acceleration_hz, 0.0],
+                         ids=["default-highpass", "highpass-bypassed"])
+def test_corrections_return_to_zero_after_saturation(blocks, acceleration_hz):
     """Saturate the corrections (stroke reached), then switch off: the return law must bring
     s_c back to zero (the high-pass on a_c must not leave an offset behind the clipping)."""
-    ctl = _controller(blocks, "paper")
+    ctl = _controller(blocks, "paper",
+                      highpass=HighPassParameters(acceleration_hz=acceleration_hz))
     desired = _desired(blocks.estimate.ee + np.array([0.5, -0.5]), cmd=blocks.hold)
     sat = 0
     for _ in range(int(0.5 / T)):
@@ -400,11 +431,15 @@ def test_corrections_return_to_zero_after_saturation(blocks):
     assert sat & FLAG_SATURATED
     start = np.abs(ctl.state.corr[0]).max()
     ctl.set_switches("paper", False)
-    for _ in range(int(30.0 / T)):
-        out = ctl.step(blocks.estimate, desired)
-    assert np.abs(out.correction[0]).max() <= 0.01 * start, (
-        f"s_c = {out.correction[0]} m 30 s after switching off (was {ctl.params.tau_off:.2f} s "
-        f"to 1 % of {start:.3f} m)")
+    est, gamma = blocks.estimate, first_mode_gamma(blocks.estimate.q, blocks.est.c)
+    args = (est.ee, est.ee_vel, desired.position, desired.velocity,
+            np.ascontiguousarray(est.drives[:, 0]), float(est.qd[2]), gamma, blocks.hold)
+    for _ in range(int(30.0 / T)):  # the block's own kernel, without the Python wrapper
+        controller_step(ctl.kernel, ctl.state, *args)
+    sc = ctl.state.corr[0]
+    assert np.abs(sc).max() <= 0.01 * start, (
+        f"s_c = {sc} m 30 s after switching off from |s_c| = {start:.3f} m "
+        f"(tau_off = {ctl.params.tau_off:.2f} s)")
 
 
 @pytest.mark.parametrize("acceleration_hz", [HighPassParameters().acceleration_hz, 0.0],
@@ -622,8 +657,9 @@ def test_invalid_parameters_leave_the_running_loop_unchanged(switching):
     loop = switching.loop
     before = [a.copy() for a in loop._kp]
     state = [a.copy() for a in loop.state]
-    with pytest.raises(ParameterError, match=r"P .*\[0\.5, 20\]"):
+    with pytest.raises(ParameterError) as err:
         loop.set_parameters(ControllerParameters(P=-1))
+    assert "P" in str(err.value) and _range(P_BOUNDS) in str(err.value)
     with pytest.raises(ParameterError):
         loop.set_controller("yes")  # type: ignore[arg-type]
     with pytest.raises(ParameterError):
