@@ -56,6 +56,7 @@ from .emulator import (
     emulate_sample_into,
 )
 from .openloop import OpenLoopRun, feedforward_commands
+from .sensors import SensorParameters
 
 FLAG_FAULT = 8  # a non-finite command was replaced by the feedforward
 
@@ -127,10 +128,12 @@ def first_mode_input_influence(q, Jc, Qc, Rc, Ainv, c, M, B, W, G, gamma):
 def closed_loop_batch_into(x, normals, uniforms, offset, out_left, out_val, sensor_p, h, n_sub,
                            drive_mode, drive, c_rig, newton_iter, tol, ew,
                            xa, Pa, xe, P, b, J, sdd_prev, am, aw, c_est, tun, uw, counts,
-                           kp, cs, lw, ff_cmd, ff_next, p_des, v_des, emu_out, est_out, ctl_out):
+                           kp, cs, lw, ff_cmd, ff_next, p_des, v_des, xi_ref, emu_out,
+                           est_out, ctl_out):
     """N closed-loop samples (see the module docstring). ff_cmd (N, 3, 2) feedforward of
     samples k, ff_next (N, 3, 2) of samples k+1, p_des, v_des (N, 2) desired end-effector
-    motion at t_{k+1}. Outputs: emulator, estimator and controller batches (preallocated).
+    motion at t_{k+1} (the controller's reference), xi_ref (N,) the planned first elastic
+    velocity (zero without a shaper). Outputs: emulator, estimator and controller batches.
     Returns the number of unconverged emulator closures."""
     f = J.shape[0]
     bad = 0
@@ -167,7 +170,7 @@ def closed_loop_batch_into(x, normals, uniforms, offset, out_left, out_val, sens
                               c_est, tun, uw, counts, est_out)
         first_mode_input_influence(xe[:f], J, uw.Qf[:, :2], uw.Rc, uw.rw.Ainv, c_est, lw.M,
                                    lw.B, lw.W, lw.G, lw.gamma)
-        xi_dot = xe[f + 2]
+        xi_dot = xe[f + 2] - xi_ref[k]
         ctl_out.xi_dot[k] = xi_dot
         flags = controller_step(kp, cs, est_out.ee[k], est_out.ee_vel[k], p_des[k], v_des[k],
                                 xa[:, 0], xi_dot, lw.gamma, ff_next[k])
@@ -226,6 +229,7 @@ class ClosedLoop:
                             np.zeros((m, 2)), np.zeros(2), np.zeros((3, 2)), np.zeros(ng),
                             gauge_coef, np.zeros((ng, 1)))
         self._ff = None
+        self._ref = None
         self._k_ff = 0
 
     # -- commands ------------------------------------------------------------------------
@@ -252,17 +256,31 @@ class ClosedLoop:
         self.params, self.compensator = params, comp
 
     def shaper_for(self, trajectory: Trajectory) -> Shaper:
-        """The configured shaper for the model's first mode at the trajectory's end pose; with
-        modal damping switched on, for the damped mode (2 zeta omega + K): a shaper tuned
-        to the open-loop 0.7 % damping would cancel a vibration the damping already removes
-        and leave its own second impulse's response instead."""
+        """The configured shaper for the model's first mode at the trajectory's end pose (the
+        feedback then tracks the model's planned response, see :meth:`_planned_response`, so
+        the open-loop mode is the one to shape for)."""
         end = tuple(np.asarray(trajectory.end_point, dtype=float))
-        base = model_shaper(self.config.shaper, self.estimator.basis, end)
-        if not (self.enabled and self.mode in ("damping", "paper+damping")):
-            return base
-        w = 2.0 * np.pi * base.frequency_hz
-        zeta = min(base.damping_ratio + self.params.K / (2.0 * w), 0.9)
-        return Shaper(base.kind, base.frequency_hz, zeta)
+        return model_shaper(self.config.shaper, self.estimator.basis, end)
+
+    def _planned_response(self, traj: Trajectory, ff) -> tuple[np.ndarray, ...]:
+        """With a shaper the planned end-effector motion is not the rigid path: the shaped
+        feedforward deflects the link on purpose and lets the deflection cancel at the end. The
+        reference the controller tracks is then the estimator's own model (nominal rig, clean
+        sensors, the same drive model) under the shaped commands: (ee, ee', q_e1') per sample,
+        so the feedback acts only on what the model did not plan."""
+        basis = self.estimator.basis
+        cfg = replace(self.config.emulator, rig=self.rig, n_modes=basis.n_modes,
+                      family=basis.family, ei_scale=1.0, ee_mass_scale=1.0,
+                      sensors=SensorParameters.clean())
+        model = RigEmulator(cfg, np.random.default_rng(0),
+                            ee_start=tuple(np.asarray(traj.start_point, dtype=float)),
+                            basis=basis)
+        t0 = model.truth()
+        _, truth = model.run(feedforward_commands(ff))
+        ee = np.concatenate([t0.ee[None], truth.ee])
+        ev = np.concatenate([t0.ee_vel[None], truth.ee_vel])
+        xi = np.concatenate([[t0.qd[2]], truth.qd[:, 2]])
+        return ee, ev, xi
 
     def start(self, trajectory: Trajectory) -> Trajectory:
         """Use ``trajectory`` (shaped by the configured shaper) from the next sample on.
@@ -272,6 +290,7 @@ class ClosedLoop:
             traj = shaped(trajectory, self.shaper_for(trajectory))
         ff = feedforward(self.rig, traj, self.rig.T)
         self._table = feedthrough_table(self.rig, traj)
+        self._ref = self._planned_response(traj, ff) if traj is not trajectory else None
         self.set_parameters(self.params)
         self._ff = ff
         self._cmds = np.concatenate([feedforward_commands(ff),
@@ -295,6 +314,15 @@ class ClosedLoop:
         ff_next = np.ascontiguousarray(cmds[1:])
         p_des = np.ascontiguousarray(ff.ee_des[idx[1:]])
         v_des = np.ascontiguousarray(ff.ee_vel_des[idx[1:]])
+        if self._ref is None:
+            p_ref, v_ref, xi_ref = p_des, v_des, np.zeros(n)
+        else:
+            # the planned response while the trajectory lasts, then the end pose at rest
+            ee, ev, xi = self._ref
+            within = (self._k_ff + 1 + np.arange(n)) <= last
+            p_ref = np.ascontiguousarray(np.where(within[:, None], ee[idx[1:]], p_des))
+            v_ref = np.ascontiguousarray(np.where(within[:, None], ev[idx[1:]], 0.0))
+            xi_ref = np.ascontiguousarray(np.where(within, xi[idx[1:]], 0.0))
         emu, est, cs = self.emulator, self.estimator, self.state
         normals, uniforms = emu._noise.take(n)
         f_rig = emu.c.phi_J.shape[0] + 2
@@ -308,8 +336,8 @@ class ClosedLoop:
             emu.T / emu.substeps, emu.substeps, emu._drive_mode, emu._drive, emu.c,
             cfg.newton_iterations, cfg.closure_tolerance, emu._work,
             est.xa, est.Pa, est.x, est.P, est.b, est.J, est.sdd_prev, est._am, est._aw, est.c,
-            est.tuning, est._w, est.counts, self._kp, cs, self._lw, ff_cmd, ff_next, p_des,
-            v_des, emu_out, est_out, ctl_out)
+            est.tuning, est._w, est.counts, self._kp, cs, self._lw, ff_cmd, ff_next, p_ref,
+            v_ref, xi_ref, emu_out, est_out, ctl_out)
         emu._k += n
         emu._bad = getattr(emu, "_bad", 0) + int(bad)
         self._k_ff += n

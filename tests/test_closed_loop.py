@@ -155,11 +155,6 @@ def test_zv_shaper_leaves_less_than_1_mm_residual():
     assert r.m["residual_mm"] <= 1.0
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "issue 4 open: with a 30 % heavier end-effector, zv + paper+damping settles 5x faster "
-    "than zv alone but its residual (max deviation after the shaped motion) is larger "
-    "(27.0 vs 13.5 mm): the feedback acts during the shaped motion and undoes part of the "
-    "shaper's cancellation (README, 'The controller')"))
 def test_heavier_end_effector_zv_with_paper_damping_beats_zv_alone():
     """Truth end-effector mass +30 %, estimator and shaper nominal."""
     zv = closed("off", 0, shaper="zv", ee_mass_scale=1.3)
