@@ -191,3 +191,21 @@ def test_corrections_inside_the_limits_in_all_runs():
           f"|s''| {peak[2]:.3f} m/s^2; saturated samples "
           f"{sum(r.m['command_saturated_samples'] for r in rows)}")
     assert math.isfinite(worst.m["correction_max_mm"])
+
+
+def test_without_compensation_the_paper_loop_is_unstable():
+    """The paper: the end-effector PD 'destabilizes the system' without G_c. Confirmed on the
+    emulator at the paper's gains (and stable with G_c, by the same criterion)."""
+    from rig_emulator.closedloop import is_stable
+
+    runs = {}
+    for compensation in (True, False):
+        cfg = ClosedLoopConfig(controller=ControllerParameters.for_mode(
+            "paper", compensation=compensation), mode="paper")
+        runs[compensation] = simulate_closed_loop(LINE, cfg, np.random.default_rng(0),
+                                                  extra_hold=8.0)
+    assert is_stable(runs[True])
+    assert not is_stable(runs[False])
+    m = runs[False].metrics()
+    assert m["command_saturated_samples"] > 0 or m["diverged"]
+    assert np.all(np.isfinite(runs[False].cmd))  # saturated, never a non-finite command
