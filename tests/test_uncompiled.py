@@ -47,6 +47,19 @@ for n in (1, 2):
     out[f"est{n}_ee"] = batch.ee
     out[f"est{n}_cov"] = batch.ee_cov
     out[f"est{n}_kappa"] = batch.kappa
+from estimator_core.controller import ControllerParameters
+from rig_emulator.closedloop import ClosedLoop, ClosedLoopConfig
+for mode, feed in (("paper+damping", "exact"), ("paper", "table")):
+    loop = ClosedLoop(ClosedLoopConfig(mode=mode, controller=ControllerParameters.for_mode(
+        mode, feedthrough=feed)), np.random.default_rng(3), (0.40, 0.80))
+    from estimator_core.trajectories import LineTrajectory
+    loop.start(LineTrajectory(start=(0.40, 0.80), end=(0.55, 0.70), duration=0.5,
+                              hold_before=0.0))
+    loop.advance(60)
+    e, s, c, _, _ = loop.advance(60)
+    out[f"cl_{mode}_ee"] = e.ee
+    out[f"cl_{mode}_corr"] = c.corr
+    out[f"cl_{mode}_est"] = s.ee
 np.savez(sys.argv[1], **out)
 """
 

@@ -1,0 +1,749 @@
+"""The real-time loop in its own process.
+
+The web server (uvicorn + viser) shares one GIL among its threads; a request handler or a
+plot update holding it for a few milliseconds would make an in-process loop miss deadlines.
+So the :class:`~rig_emulator.closedloop.ClosedLoop` runs in a child process that only steps,
+paces, applies commands and publishes:
+
+* telemetry, one row per sample, into a :class:`server.telemetry.TelemetryRing`;
+* loop statistics into a :class:`server.telemetry.SharedRecord` (:data:`STATS_FIELDS`);
+* command replies through a reply queue.
+
+Process start method: ``spawn``. The parent is a threaded server (uvicorn's loop, viser's
+threads, the client's reply thread); ``fork`` would copy locks held by those threads and
+numba/LLVM state mid-use, which is the classic fork-with-threads deadlock. ``spawn`` starts a
+fresh interpreter that imports only what the loop needs, behaves the same on Linux, macOS and
+Windows, and its extra start-up cost (imports, loading the numba cache) is paid once per run.
+``forkserver`` would also be safe but only pays off when many children are started.
+
+Pacing: batches of ``batch`` (40) samples, one per ``period_s / speed`` (10 ms) of wall time
+on ``time.monotonic`` (CLOCK_MONOTONIC is system-wide, so the parent can compare the
+heartbeat with its own clock). A late batch runs back to back with the next ones (no sleep)
+as long as the loop is at most ``max_catchup`` (2) batches behind; further behind, the
+schedule slips to now and an overrun is counted (the lost wall time is ``slip_s``).
+
+Commands are applied between batches (a sample boundary) one at a time; a handler validates
+everything before it changes anything, so a command that raises (ParameterError, ValueError,
+TypeError, ...) changes nothing and its reply carries the message. A reply of an applied
+command carries ``k``, the index of the first sample computed with it in effect.
+
+Faults: a sample whose command was non-finite (control flags 4 or 8) latches ``fault``,
+switches the controller off (the kernel already replaced the command by the feedforward) and
+refuses switching it on again until ``clear_fault``; saturated samples (flag 1) are counted.
+An exception in the loop step halts stepping (``halted``) but the process keeps its heartbeat
+and keeps answering commands; nothing crashes the process short of a kill.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import gc
+import itertools
+import math
+import multiprocessing as mp
+import os
+import queue
+import signal
+import threading
+import time
+import traceback
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from estimator_core.controller import CONTROLLER_MODES, FLAG_NONFINITE, FLAG_SATURATED
+from estimator_core.params import HOME_POSE, ParameterError
+from estimator_core.trajectories import LineTrajectory, _Timed
+from server.telemetry import (
+    CHANNEL_INDEX,
+    SAMPLE_RATE_HZ,
+    TELEMETRY_CHANNELS,
+    RingReader,
+    RingWriter,
+    SharedRecord,
+    TelemetryRing,
+)
+
+START_METHOD = "spawn"
+BATCH = 40  # samples per batch
+PERIOD_S = 0.010  # wall time per batch at speed 1
+MAX_CATCHUP = 2  # batches run back to back before the schedule slips
+LATENESS_WINDOW = 500  # batches (5 s at speed 1) of the lateness and compute statistics
+MAX_COMMANDS_PER_BOUNDARY = 16
+MAX_TRAJECTORY_S = 300.0
+POSE_TOLERANCE = 1e-6  # m, an explicit trajectory start must be the commanded pose
+FLAG_FAULT = 8  # rig_emulator.closedloop.FLAG_FAULT (not imported: keeps numba out of here)
+FAULT_BITS = FLAG_NONFINITE | FLAG_FAULT
+
+LOOP_STATES = ("starting", "warming_up", "running", "stopped", "error")
+STATS_FIELDS: tuple[str, ...] = (
+    "pid", "state", "sample_index", "t_sim", "heartbeat", "speed", "batches",
+    "rtf_last", "rtf_min", "overruns", "slip_s",
+    "lateness_p50_ms", "lateness_p99_ms", "lateness_max_ms",
+    "compute_us_per_sample", "compute_us_per_sample_max",
+    "fault", "flags_latched", "fault_samples", "saturated_samples", "halted",
+    "controller_enabled", "controller_mode_code", "trajectory_active",
+    "commands_applied", "commands_rejected", "warmup_s",
+)
+_INT_STATS = {"pid", "sample_index", "batches", "overruns", "fault_samples",
+              "saturated_samples", "flags_latched", "commands_applied", "commands_rejected",
+              "controller_mode_code"}
+_BOOL_STATS = {"fault", "halted", "controller_enabled", "trajectory_active"}
+
+
+class CommandError(ValueError):
+    """A command that cannot be applied in the loop's current state."""
+
+
+@dataclass(frozen=True)
+class HoldTrajectory(_Timed):
+    """Rest at ``point`` [m] (the motion the loop holds while idle)."""
+
+    point: tuple[float, float]
+    duration: float = 0.01
+    hold_before: float = 0.0
+    hold_after: float = 0.0
+
+    def __post_init__(self) -> None:
+        pt = np.asarray(self.point, dtype=float)
+        if pt.shape != (2,) or not np.all(np.isfinite(pt)):
+            raise ValueError(f"HoldTrajectory point must be two finite numbers, got "
+                             f"{self.point!r}")
+        object.__setattr__(self, "point", (float(pt[0]), float(pt[1])))
+        if not (math.isfinite(self.duration) and self.duration > 0):
+            raise ValueError("HoldTrajectory duration must be > 0")
+
+    @property
+    def start_point(self) -> np.ndarray:
+        return np.array(self.point)
+
+    @property
+    def end_point(self) -> np.ndarray:
+        return np.array(self.point)
+
+    def path_point(self, p) -> np.ndarray:
+        q = np.asarray(p, dtype=float)
+        pts = np.broadcast_to(self.start_point, (*q.shape, 2))
+        return np.array(pts)
+
+    def _geometry(self, seg, p, pd, pdd):
+        n = np.shape(p)[0]
+        return (np.broadcast_to(self.start_point, (n, 2)).copy(), np.zeros((n, 2)),
+                np.zeros((n, 2)))
+
+
+# ----------------------------------------------------------------------------- loop core
+
+
+class LoopCore:
+    """The closed loop with its commands and telemetry rows, without pacing (the loop process
+    drives it; tests may drive it in-process)."""
+
+    def __init__(self, config=None, seed: int = 0, ee_start: tuple[float, float] = HOME_POSE,
+                 writer: RingWriter | None = None, batch: int = BATCH):
+        from rig_emulator.closedloop import ClosedLoop, ClosedLoopConfig  # numba lives here
+
+        config = ClosedLoopConfig() if config is None else config
+        self.loop = ClosedLoop(config, np.random.default_rng(seed), tuple(ee_start))
+        self.T = float(self.loop.rig.T)
+        self.writer = writer
+        self.k = 0  # next sample index (= samples done)
+        self.commanded_pose = (float(ee_start[0]), float(ee_start[1]))
+        self.trajectory_end_k = 0
+        self.loop.start(HoldTrajectory(self.commanded_pose))
+        self._rows = np.zeros((batch, len(TELEMETRY_CHANNELS)))
+        self.fault = False
+        self.flags_latched = 0
+        self.fault_samples = 0
+        self.saturated_samples = 0
+        self.halted = False
+        self.error: str | None = None
+        self.commands_applied = 0
+        self.commands_rejected = 0
+        self._handlers = {
+            "set_controller": self._set_controller,
+            "set_gains": self._set_gains,
+            "start_trajectory": self._start_trajectory,
+            "home": self._home,
+            "stop": self._stop,
+            "clear_fault": self._clear_fault,
+            "get_state": self._get_state,
+        }
+
+    @property
+    def commands(self) -> tuple[str, ...]:
+        return tuple(self._handlers)
+
+    @property
+    def trajectory_active(self) -> bool:
+        return self.k < self.trajectory_end_k
+
+    # -- stepping ----------------------------------------------------------------------------
+    def step(self, n: int) -> None:
+        """Run n samples, account the flags and append the telemetry rows (no-op if halted)."""
+        if self.halted:
+            return
+        try:
+            emu, est, ctl, p_des, _ = self.loop.advance(n)
+        except Exception:  # never crash the loop process: halt and report
+            self.halted, self.fault = True, True
+            self.error = traceback.format_exc()
+            return
+        k0 = self.k
+        self.k += n
+        self._account(ctl.flags, est.ee, emu.ee)
+        if self.writer is not None:
+            self.writer.append(self._fill_rows(k0, n, emu, est, ctl, p_des))
+
+    def _account(self, flags: np.ndarray, ee_est: np.ndarray, ee_true: np.ndarray) -> None:
+        bits = int(np.bitwise_or.reduce(flags)) if flags.size else 0
+        n_fault = int(np.count_nonzero(flags & FAULT_BITS))
+        if not (np.all(np.isfinite(ee_est)) and np.all(np.isfinite(ee_true))):
+            bits |= FLAG_NONFINITE
+            n_fault = max(n_fault, 1)
+        self.flags_latched |= bits
+        self.saturated_samples += int(np.count_nonzero(flags & FLAG_SATURATED))
+        if n_fault:
+            self.fault = True
+            self.fault_samples += n_fault
+            if self.loop.enabled:
+                self.loop.set_controller(False)
+
+    def _fill_rows(self, k0, n, emu, est, ctl, p_des) -> np.ndarray:
+        r = self._rows[:n] if n <= self._rows.shape[0] else np.zeros((n, self._rows.shape[1]))
+        ci = CHANNEL_INDEX
+        ks = np.arange(k0, k0 + n, dtype=np.float64)
+        r[:, ci["k"]] = ks
+        r[:, ci["t"]] = (ks + 1.0) * self.T
+        r[:, ci["ee_des_x"]:ci["ee_des_x"] + 2] = p_des
+        r[:, ci["ee_est_x"]:ci["ee_est_x"] + 2] = est.ee
+        r[:, ci["ee_true_x"]:ci["ee_true_x"] + 2] = emu.ee
+        r[:, ci["err_est"]] = np.hypot(est.ee[:, 0] - p_des[:, 0], est.ee[:, 1] - p_des[:, 1])
+        r[:, ci["err_true"]] = np.hypot(emu.ee[:, 0] - p_des[:, 0], emu.ee[:, 1] - p_des[:, 1])
+        for name, src in (("kappa_meas_1", emu.kappa_meas), ("kappa_est_1", est.kappa),
+                          ("kappa_true_1", emu.kappa)):
+            i, g = ci[name], min(3, src.shape[1])
+            r[:, i:i + g] = src[:, :g]
+            r[:, i + g:i + 3] = np.nan
+        r[:, ci["s1_meas"]:ci["s1_meas"] + 2] = emu.s_meas
+        r[:, ci["s1_est"]:ci["s1_est"] + 2] = est.drives[:, :, 0]
+        r[:, ci["s1_corr"]:ci["s1_corr"] + 2] = ctl.corr[:, 0, :]
+        r[:, ci["controller_enabled"]] = float(self.loop.enabled)
+        r[:, ci["controller_mode_code"]] = float(CONTROLLER_MODES.index(self.loop.mode))
+        r[:, ci["flags"]] = ctl.flags
+        r[:, ci["nis"]] = est.nis
+        return r
+
+    # -- commands ----------------------------------------------------------------------------
+    def command(self, name: str, kwargs: dict | None = None) -> dict[str, Any]:
+        """Apply one command now (between samples); never raises. Reply: ``ok``, ``k`` (the
+        first sample with the command in effect), ``result`` or ``error``."""
+        handler = self._handlers.get(name) if isinstance(name, str) else None
+        if handler is None:
+            self.commands_rejected += 1
+            return {"ok": False, "k": None,
+                    "error": f"unknown command {name!r}; known: {', '.join(self._handlers)}"}
+        if kwargs is None:
+            kwargs = {}
+        if not isinstance(kwargs, dict):
+            self.commands_rejected += 1
+            return {"ok": False, "k": None, "error": "command arguments must be a dict"}
+        try:
+            result = handler(**kwargs)
+        except (ParameterError, ValueError, TypeError) as exc:
+            self.commands_rejected += 1
+            return {"ok": False, "k": None, "error": f"{type(exc).__name__}: {exc}"}
+        except Exception as exc:  # a bug in a handler: report, do not die
+            self.commands_rejected += 1
+            return {"ok": False, "k": None,
+                    "error": f"unexpected {type(exc).__name__}: {exc}"}
+        self.commands_applied += 1
+        return {"ok": True, "k": self.k, "result": result}
+
+    def _set_controller(self, enabled: bool, mode: str | None = None) -> dict:
+        if not isinstance(enabled, bool):
+            raise TypeError(f"enabled must be True or False, got {enabled!r}")
+        if enabled and self.fault:
+            raise CommandError("a fault is latched; send clear_fault before switching the "
+                               "controller on")
+        self.loop.set_controller(enabled, mode)  # validates before it changes anything
+        return {"enabled": self.loop.enabled, "mode": self.loop.mode}
+
+    def _set_gains(self, P: float | None = None, D: float | None = None,
+                   K: float | None = None) -> dict:
+        from estimator_core.controller import ControllerParameters
+
+        cur = self.loop.params
+        gains = {"P": cur.P if P is None else P, "D": cur.D if D is None else D,
+                 "K": cur.K if K is None else K}
+        others = {f.name: getattr(cur, f.name) for f in dataclasses.fields(cur)
+                  if f.name not in gains}
+        params = ControllerParameters.for_mode(self.loop.mode, **others, **gains)
+        self.loop.set_parameters(params)
+        return {"P": params.P, "D": params.D, "K": params.K}
+
+    def _start_line(self, start, end, duration, hold_before=0.0, hold_after=0.0) -> dict:
+        if self.trajectory_active:
+            raise CommandError(f"a trajectory is running until sample {self.trajectory_end_k}; "
+                               f"a new one starts only at rest")
+        cur = np.array(self.commanded_pose)
+        if start is None:
+            start = self.commanded_pose
+        else:
+            st = np.asarray(start, dtype=float)
+            if st.shape != (2,) or not np.all(np.isfinite(st)):
+                raise ValueError(f"start must be two finite numbers, got {start!r}")
+            if float(np.hypot(*(st - cur))) > POSE_TOLERANCE:
+                raise CommandError(f"start {tuple(st.tolist())} is not the current commanded "
+                                   f"pose {self.commanded_pose}; omit it to start there")
+            start = self.commanded_pose
+        traj = LineTrajectory(start=start, end=end, duration=duration,
+                              hold_before=hold_before, hold_after=hold_after)
+        if traj.total_duration > MAX_TRAJECTORY_S:
+            raise ValueError(f"trajectory lasts {traj.total_duration:g} s > "
+                             f"{MAX_TRAJECTORY_S:g} s")
+        used = self.loop.start(traj)  # raises (TrajectoryError) before it changes anything
+        n = int(round(used.total_duration / self.T))
+        self.trajectory_end_k = self.k + n
+        self.commanded_pose = (float(traj.end[0]), float(traj.end[1]))
+        return {"start": list(traj.start), "end": list(traj.end), "samples": n,
+                "end_k": self.trajectory_end_k, "duration_s": float(used.total_duration)}
+
+    def _start_trajectory(self, trajectory: dict) -> dict:
+        if not isinstance(trajectory, dict):
+            raise TypeError(f"trajectory must be a dict, got {type(trajectory).__name__}")
+        spec = dict(trajectory)
+        kind = spec.pop("type", "line")
+        if kind != "line":
+            raise ValueError(f"trajectory type {kind!r} is not supported yet (only 'line')")
+        allowed = {"start", "end", "duration", "hold_before", "hold_after"}
+        unknown = set(spec) - allowed
+        if unknown:
+            raise ValueError(f"unknown line trajectory field(s) {sorted(unknown)}; allowed: "
+                             f"{sorted(allowed)}")
+        missing = {"end", "duration"} - set(spec)
+        if missing:
+            raise ValueError(f"a line trajectory needs {sorted(missing)}")
+        return self._start_line(spec.get("start"), spec["end"], spec["duration"],
+                                spec.get("hold_before", 0.0), spec.get("hold_after", 0.0))
+
+    def _home(self, duration: float | None = None) -> dict:
+        dist = float(np.hypot(*(np.array(HOME_POSE) - np.array(self.commanded_pose))))
+        if dist <= POSE_TOLERANCE and not self.trajectory_active:
+            return {"already_home": True}
+        if duration is None:
+            duration = max(0.5, 3.0 * dist)  # s; the default line does 0.18 m in 0.5 s
+        return self._start_line(None, HOME_POSE, duration)
+
+    def _stop(self) -> dict:
+        if not self.trajectory_active:
+            return {"already_at_rest": True}
+        # TODO: a smooth stop in the middle of a motion needs a decelerating profile from the
+        # current velocity; until then the running motion completes.
+        raise CommandError("stopping a running motion is not implemented yet; it completes")
+
+    def _clear_fault(self) -> dict:
+        if self.halted:
+            raise CommandError("the loop halted after an error; restart the loop process")
+        was = self.fault
+        self.fault = False
+        return {"cleared": was}
+
+    def _get_state(self) -> dict:
+        p = self.loop.params
+        return {"k": self.k, "mode": self.loop.mode, "enabled": self.loop.enabled,
+                "P": p.P, "D": p.D, "K": p.K, "trajectory_active": self.trajectory_active,
+                "trajectory_end_k": self.trajectory_end_k,
+                "commanded_pose": list(self.commanded_pose), "fault": self.fault,
+                "flags_latched": self.flags_latched, "halted": self.halted,
+                "error": self.error}
+
+
+# ----------------------------------------------------------------------------- child side
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    config: Any = None  # ClosedLoopConfig; None: the default
+    seed: int = 0
+    ee_start: tuple[float, float] = HOME_POSE
+    speed: float = 1.0
+    batch: int = BATCH
+    period_s: float = PERIOD_S
+    max_catchup: int = MAX_CATCHUP
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.speed, (int, float)) and math.isfinite(self.speed)
+                and 0.01 <= self.speed <= 100.0):
+            raise ValueError(f"speed must be in [0.01, 100], got {self.speed!r}")
+        if not (isinstance(self.batch, int) and 1 <= self.batch <= 4000):
+            raise ValueError(f"batch must be an integer in [1, 4000], got {self.batch!r}")
+        if not (math.isfinite(self.period_s) and self.period_s > 0):
+            raise ValueError(f"period_s must be > 0, got {self.period_s!r}")
+        if not (isinstance(self.max_catchup, int) and self.max_catchup >= 0):
+            raise ValueError(f"max_catchup must be an integer >= 0, got {self.max_catchup!r}")
+
+
+class _Pacer:
+    def __init__(self, core: LoopCore, settings: LoopSettings, stats: SharedRecord,
+                 cmd_q, reply_q, warmup_s: float):
+        self.core, self.s, self.stats = core, settings, stats
+        self.cmd_q, self.reply_q = cmd_q, reply_q
+        self.period = settings.period_s / settings.speed
+        self.overruns = 0
+        self.slip_s = 0.0
+        self.batches = 0
+        self.rtf_last = math.nan
+        self.rtf_min = math.nan
+        self.warmup_s = warmup_s
+        self.lateness = np.zeros(LATENESS_WINDOW)
+        self.compute = np.zeros(LATENESS_WINDOW)
+        self.n_window = 0
+        self.parent = mp.parent_process()
+        self._stat_cache = (math.nan,) * 5
+
+    def publish(self, state: str, heartbeat: float) -> None:
+        core, st = self.core, self.stats
+        v, ix = st.local, st.index
+        if self.batches % 10 == 0 or self.n_window < 10:  # percentiles every 100 ms
+            m = min(self.n_window, LATENESS_WINDOW)
+            if m:
+                lat, comp = self.lateness[:m], self.compute[:m]
+                p50, p99 = np.percentile(lat, (50.0, 99.0))
+                self._stat_cache = (1e3 * p50, 1e3 * p99, 1e3 * float(lat.max()),
+                                    1e6 * float(comp.mean()) / self.s.batch,
+                                    1e6 * float(comp.max()) / self.s.batch)
+        for name, val in (
+                ("pid", os.getpid()), ("state", LOOP_STATES.index(state)),
+                ("sample_index", core.k), ("t_sim", core.k * core.T), ("heartbeat", heartbeat),
+                ("speed", self.s.speed), ("batches", self.batches), ("rtf_last", self.rtf_last),
+                ("rtf_min", self.rtf_min), ("overruns", self.overruns), ("slip_s", self.slip_s),
+                ("lateness_p50_ms", self._stat_cache[0]),
+                ("lateness_p99_ms", self._stat_cache[1]),
+                ("lateness_max_ms", self._stat_cache[2]),
+                ("compute_us_per_sample", self._stat_cache[3]),
+                ("compute_us_per_sample_max", self._stat_cache[4]),
+                ("fault", core.fault), ("flags_latched", core.flags_latched),
+                ("fault_samples", core.fault_samples),
+                ("saturated_samples", core.saturated_samples), ("halted", core.halted),
+                ("controller_enabled", core.loop.enabled),
+                ("controller_mode_code", CONTROLLER_MODES.index(core.loop.mode)),
+                ("trajectory_active", core.trajectory_active),
+                ("commands_applied", core.commands_applied),
+                ("commands_rejected", core.commands_rejected), ("warmup_s", self.warmup_s)):
+            v[ix[name]] = float(val)
+        st.publish()
+
+    def handle_commands(self) -> bool:
+        """Apply the queued commands (at most a few per boundary). True: shut down."""
+        for _ in range(MAX_COMMANDS_PER_BOUNDARY):
+            try:
+                msg = self.cmd_q.get_nowait()
+            except queue.Empty:
+                return False
+            except (EOFError, OSError):
+                return True  # the parent's end is gone
+            rid = msg.get("id") if isinstance(msg, dict) else None
+            name = msg.get("name") if isinstance(msg, dict) else None
+            if name == "shutdown":
+                self.reply_q.put({"id": rid, "ok": True, "k": self.core.k, "result": None})
+                return True
+            reply = self.core.command(name, msg.get("kwargs") if isinstance(msg, dict) else None)
+            reply["id"] = rid
+            self.reply_q.put(reply)
+        return False
+
+    def run(self) -> None:
+        period, n, T = self.period, self.s.batch, self.core.T
+        max_late = self.s.max_catchup * period
+        t_next = time.monotonic()
+        win_t0, win_k0 = t_next, self.core.k
+        while True:
+            now = time.monotonic()
+            late = now - t_next
+            if late > max_late:  # too far behind: slip the schedule
+                self.overruns += 1
+                self.slip_s += late
+                t_next = now
+            i = self.n_window % LATENESS_WINDOW
+            self.lateness[i] = max(late, 0.0)
+            if self.handle_commands():
+                break
+            c0 = time.perf_counter()
+            self.core.step(n)
+            self.compute[i] = time.perf_counter() - c0
+            self.n_window += 1
+            self.batches += 1
+            t_next += period
+            now = time.monotonic()
+            if now - win_t0 >= 1.0:
+                self.rtf_last = (self.core.k - win_k0) * T / (now - win_t0)
+                self.rtf_min = (self.rtf_last if math.isnan(self.rtf_min)
+                                else min(self.rtf_min, self.rtf_last))
+                win_t0, win_k0 = now, self.core.k
+                if self.parent is not None and not self.parent.is_alive():
+                    break  # orphaned: nobody will read or stop us
+            self.publish("running", now)
+            delay = t_next - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+
+
+def _child_main(settings: LoopSettings, ring_name: str, stats_name: str, cmd_q,
+                reply_q) -> None:
+    """Entry point of the loop process."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the parent, which stops us
+    stats = SharedRecord.attach(stats_name, STATS_FIELDS)
+    ring = TelemetryRing.attach(ring_name)
+
+    def state(name: str) -> None:
+        stats.local[stats.index["state"]] = LOOP_STATES.index(name)
+        stats.local[stats.index["pid"]] = os.getpid()
+        stats.local[stats.index["heartbeat"]] = time.monotonic()
+        stats.publish()
+
+    try:
+        state("starting")
+        core = LoopCore(settings.config, settings.seed, settings.ee_start, ring.writer(),
+                        settings.batch)
+        state("warming_up")
+        t0 = time.perf_counter()
+        core.step(settings.batch)  # compiles (or loads) the numba kernels; real rest samples
+        warmup = time.perf_counter() - t0
+        if core.halted:
+            raise RuntimeError(f"warm-up step failed:\n{core.error}")
+        gc.collect()
+        gc.freeze()  # the imported world is permanent: keeps later collections short
+        pacer = _Pacer(core, settings, stats, cmd_q, reply_q, warmup)
+        pacer.publish("running", time.monotonic())
+        reply_q.put({"id": None, "event": "ready", "pid": os.getpid(), "warmup_s": warmup,
+                     "sample_index": core.k, "commands": list(core.commands)})
+        pacer.run()
+        pacer.publish("stopped", time.monotonic())
+    except BaseException:
+        stats.local[stats.index["state"]] = LOOP_STATES.index("error")
+        stats.publish()
+        reply_q.put({"id": None, "event": "error", "error": traceback.format_exc()})
+    finally:
+        reply_q.close()
+        reply_q.join_thread()  # flush the replies before exiting
+        ring.close()
+        stats.close()
+
+
+# ----------------------------------------------------------------------------- parent side
+
+
+class LoopClient:
+    """The parent's handle on a running loop: commands, statistics, telemetry readers.
+    Thread-safe (replies are routed by request id by one background thread)."""
+
+    def __init__(self, cmd_q, reply_q, stats_name: str, ring_name: str, is_alive):
+        self._cmd_q, self._reply_q = cmd_q, reply_q
+        self._stats = SharedRecord.attach(stats_name, STATS_FIELDS)
+        self.ring = TelemetryRing.attach(ring_name)
+        self._is_alive = is_alive
+        self._ids = itertools.count(1)
+        self._cond = threading.Condition()
+        self._replies: dict[int, dict] = {}
+        self._waiting: set[int] = set()
+        self.events: list[dict] = []  # unsolicited messages (e.g. an error report)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._dispatch, name="loop-replies", daemon=True)
+        self._thread.start()
+
+    def _dispatch(self) -> None:
+        while not self._stop.is_set():
+            try:
+                msg = self._reply_q.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            except (EOFError, OSError, ValueError):
+                return
+            with self._cond:
+                rid = msg.get("id")
+                if rid in self._waiting:
+                    self._replies[rid] = msg
+                    self._cond.notify_all()
+                elif rid is None:
+                    self.events.append(msg)
+                # else: the caller timed out; drop the late reply
+
+    def command(self, name: str, timeout: float = 5.0, **kwargs) -> dict:
+        """Send one command and wait for its reply: {"ok", "k", "result" | "error", "id"}.
+        Raises TimeoutError without a reply in ``timeout`` s, RuntimeError if the loop
+        process is not running."""
+        if not self._is_alive():
+            raise RuntimeError("the loop process is not running")
+        rid = next(self._ids)
+        with self._cond:
+            self._waiting.add(rid)
+        try:
+            self._cmd_q.put({"id": rid, "name": name, "kwargs": kwargs})
+            deadline = time.monotonic() + timeout
+            with self._cond:
+                while rid not in self._replies:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        raise TimeoutError(f"no reply to {name!r} within {timeout:g} s")
+                    self._cond.wait(min(left, 0.2))
+                    if rid not in self._replies and not self._is_alive():
+                        raise RuntimeError(f"the loop process ended before replying to "
+                                           f"{name!r}")
+                return self._replies.pop(rid)
+        finally:
+            with self._cond:
+                self._waiting.discard(rid)
+                self._replies.pop(rid, None)
+
+    def stats(self) -> dict:
+        """A consistent snapshot of the loop statistics (see :data:`STATS_FIELDS`; ``state``
+        as a name, counters as ints, ``heartbeat_age_s`` against this process's monotonic
+        clock)."""
+        raw = self._stats.snapshot()
+        out: dict[str, Any] = {}
+        for k, v in raw.items():
+            if k == "state":
+                out[k] = LOOP_STATES[int(v)] if math.isfinite(v) else "starting"
+            elif k in _INT_STATS:
+                out[k] = int(v) if math.isfinite(v) else 0
+            elif k in _BOOL_STATS:
+                out[k] = bool(v) if math.isfinite(v) else False
+            else:
+                out[k] = v
+        hb = raw["heartbeat"]
+        out["heartbeat_age_s"] = time.monotonic() - hb if math.isfinite(hb) else math.inf
+        if math.isfinite(raw["controller_mode_code"]):
+            out["controller_mode"] = CONTROLLER_MODES[int(raw["controller_mode_code"])]
+        return out
+
+    def reader(self, start: str | int = "now", max_lag_s: float = 1.0) -> RingReader:
+        """A telemetry reader with its own cursor (see :class:`server.telemetry.RingReader`)."""
+        return RingReader(self.ring, start=start, max_lag_s=max_lag_s)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        self.ring.close()
+        self._stats.close()
+
+
+class LoopProcess:
+    """Owner of the loop process and its shared memory.
+
+    ``start()`` creates the ring and the statistics record, spawns the child, waits until it
+    has compiled its kernels (the first run on a fresh numba cache takes a minute or two) and
+    returns a :class:`LoopClient`; ``stop()`` asks the child to finish (a kill after
+    ``timeout``) and removes the shared memory."""
+
+    def __init__(self, config=None, *, seed: int = 0,
+                 ee_start: tuple[float, float] = HOME_POSE, speed: float = 1.0,
+                 batch: int = BATCH, period_s: float = PERIOD_S,
+                 max_catchup: int = MAX_CATCHUP, ring_seconds: float = 30.0,
+                 start_method: str = START_METHOD):
+        self.settings = LoopSettings(config, seed, tuple(ee_start), float(speed), batch,
+                                     period_s, max_catchup)
+        if not (math.isfinite(ring_seconds) and ring_seconds >= 2.0):
+            raise ValueError(f"ring_seconds must be >= 2, got {ring_seconds!r}")
+        if start_method not in ("spawn", "forkserver"):
+            raise ValueError("start_method must be 'spawn' or 'forkserver' (fork is unsafe "
+                             "with threads and numba)")
+        self.ring_capacity = int(math.ceil(ring_seconds * SAMPLE_RATE_HZ))
+        self._ctx = mp.get_context(start_method)
+        self._proc = None
+        self._ring: TelemetryRing | None = None
+        self._stats: SharedRecord | None = None
+        self._client: LoopClient | None = None
+        self.ready_info: dict | None = None
+
+    @property
+    def client(self) -> LoopClient:
+        if self._client is None:
+            raise RuntimeError("the loop process is not started")
+        return self._client
+
+    @property
+    def pid(self) -> int | None:
+        return None if self._proc is None else self._proc.pid
+
+    @property
+    def exitcode(self) -> int | None:
+        return None if self._proc is None else self._proc.exitcode
+
+    def is_alive(self) -> bool:
+        return self._proc is not None and self._proc.is_alive()
+
+    def start(self, timeout: float = 600.0) -> LoopClient:
+        if self._proc is not None:
+            raise RuntimeError("already started")
+        self._ring = TelemetryRing.create(self.ring_capacity)
+        self._stats = SharedRecord.create(STATS_FIELDS)
+        self._cmd_q = self._ctx.Queue()
+        self._reply_q = self._ctx.Queue()
+        self._proc = self._ctx.Process(
+            target=_child_main, name="flexrig-loop", daemon=True,
+            args=(self.settings, self._ring.name, self._stats.name, self._cmd_q,
+                  self._reply_q))
+        try:
+            self._proc.start()
+            deadline = time.monotonic() + timeout
+            while True:
+                try:
+                    msg = self._reply_q.get(timeout=0.2)
+                except queue.Empty:
+                    if not self._proc.is_alive():
+                        raise RuntimeError(f"the loop process exited during start-up (code "
+                                           f"{self._proc.exitcode})") from None
+                    if time.monotonic() > deadline:
+                        raise TimeoutError(f"the loop process was not ready within "
+                                           f"{timeout:g} s") from None
+                    continue
+                if msg.get("event") == "ready":
+                    self.ready_info = msg
+                    break
+                if msg.get("event") == "error":
+                    raise RuntimeError(f"the loop process failed to start:\n{msg['error']}")
+        except BaseException:
+            self.stop(timeout=2.0)
+            raise
+        self._client = LoopClient(self._cmd_q, self._reply_q, self._stats.name,
+                                  self._ring.name, self.is_alive)
+        return self._client
+
+    def stop(self, timeout: float = 10.0) -> int | None:
+        """Stop the loop (clean shutdown command, then terminate/kill if needed), release the
+        shared memory. Returns the exit code (0: clean). Idempotent."""
+        proc = self._proc
+        if proc is not None and proc.is_alive():
+            try:
+                self._cmd_q.put({"id": None, "name": "shutdown", "kwargs": {}})
+            except (OSError, ValueError):
+                pass
+            proc.join(timeout)
+            if proc.is_alive():
+                proc.terminate()
+                proc.join(2.0)
+            if proc.is_alive():
+                proc.kill()
+                proc.join(2.0)
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+        for q in (getattr(self, "_cmd_q", None), getattr(self, "_reply_q", None)):
+            if q is not None:
+                q.cancel_join_thread()  # the child is gone: do not block on unread data
+                q.close()
+        self._cmd_q = self._reply_q = None
+        for shm in (self._ring, self._stats):
+            if shm is not None:
+                shm.close()
+                shm.unlink()
+        self._ring = self._stats = None
+        return None if proc is None else proc.exitcode
+
+    def __enter__(self) -> LoopClient:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()

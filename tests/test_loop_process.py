@@ -1,0 +1,432 @@
+"""The real-time loop in its own process (server.loop_process) and its shared-memory
+telemetry (server.telemetry).
+
+No timed assertions: the loop's pacing is only checked for loose properties (the sample index
+grows, the heartbeat is recent, a stalled reader does not add overruns beyond noise). Waits
+poll with generous timeouts. The first run compiles the numba kernels in the loop process
+(a minute or two on a fresh cache).
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import time
+from multiprocessing import shared_memory
+
+import numpy as np
+import pytest
+
+from estimator_core.params import HOME_POSE
+from server.loop_process import LoopCore, LoopProcess
+from server.telemetry import (
+    CHANNEL_INDEX,
+    TELEMETRY_CHANNELS,
+    SharedRecord,
+    TelemetryRing,
+)
+
+C = len(TELEMETRY_CHANNELS)
+CI = CHANNEL_INDEX
+T = 0.25e-3
+START_TIMEOUT = 900.0  # s, a fresh numba cache compiles in the child
+
+
+def rows_for(k0: int, n: int) -> np.ndarray:
+    """Test rows: channel j of row k holds k * 1000 + j (exact in float64)."""
+    k = np.arange(k0, k0 + n, dtype=np.float64)[:, None]
+    return k * 1000.0 + np.arange(C, dtype=np.float64)[None, :]
+
+
+def assert_rows_of(read) -> None:
+    np.testing.assert_array_equal(read.rows, read.k[:, None] * 1000.0 + np.arange(C))
+
+
+@pytest.fixture
+def ring():
+    r = TelemetryRing.create(capacity=12000)
+    yield r
+    r.close()
+    r.unlink()
+
+
+def wait_for(predicate, timeout: float = 60.0, what: str = "condition"):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.02)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+# ----------------------------------------------------------------------------- ring
+
+
+def test_ring_roundtrip_in_one_process(ring):
+    w = ring.writer()
+    rd = ring.reader()  # "now": nothing yet
+    assert rd.read_new(decimate_to_hz=None).rows.shape == (0, C)
+    for b in range(3):
+        assert w.append(rows_for(40 * b, 40)) == 40 * (b + 1)
+    got = rd.read_new(decimate_to_hz=None)
+    assert (got.k0, got.k1, got.gap) == (0, 120, 0)
+    np.testing.assert_array_equal(got.k, np.arange(120))
+    assert_rows_of(got)
+    np.testing.assert_array_equal(got.column("t"), got.k * 1000.0 + CI["t"])
+    assert rd.read_new(decimate_to_hz=None).rows.shape[0] == 0
+    # a second process-local handle attached by name sees the same rows and names
+    other = TelemetryRing.attach(ring.name)
+    assert other.channels == TELEMETRY_CHANNELS and other.write_count == 120
+    assert_rows_of(other.read(10, 50))
+    other.close()
+    with pytest.raises(ValueError):
+        w.append(np.zeros((3, C + 1)))
+
+
+def test_ring_wraparound_and_absolute_reads():
+    ring = TelemetryRing.create(capacity=100)
+    try:
+        w = ring.writer()
+        for b in range(7):
+            w.append(rows_for(30 * b, 30))  # 210 rows through 100 slots
+        assert ring.write_count == 210 and ring.oldest == 110
+        tail = ring.read(150, 210)
+        assert tail.gap == 0
+        np.testing.assert_array_equal(tail.k, np.arange(150, 210))
+        assert_rows_of(tail)
+        old = ring.read(50, 210)  # 50..109 are overwritten
+        assert old.gap == 60 and old.k0 == 110
+        np.testing.assert_array_equal(old.k, np.arange(110, 210))
+        assert_rows_of(old)
+        assert ring.read(0, 50).rows.shape[0] == 0 and ring.read(0, 50).gap == 50
+        assert ring.read(200, 500).k[-1] == 209  # clipped to what is published
+        with pytest.raises(ValueError):
+            w.append(rows_for(0, 101))  # more than the capacity at once
+    finally:
+        ring.close()
+        ring.unlink()
+
+
+def test_reader_skips_ahead_and_reports_the_gap(ring):
+    rd = ring.reader(start=0)  # 1 s at 4 kHz = 4000 samples of allowed lag
+    w = ring.writer()
+    for b in range(250):
+        w.append(rows_for(40 * b, 40))  # 10000 samples = 2.5 s
+    got = rd.read_new(decimate_to_hz=None)
+    assert got.gap == 6000 and got.k0 == 6000 and got.k1 == 10000
+    np.testing.assert_array_equal(got.k, np.arange(6000, 10000))
+    assert_rows_of(got)
+    again = rd.read_new(decimate_to_hz=None)
+    assert again.gap == 0 and again.rows.shape[0] == 0
+    assert rd.total_gap == 6000
+    w.append(rows_for(10000, 40))
+    nxt = rd.read_new(decimate_to_hz=None)
+    assert nxt.gap == 0 and nxt.k[0] == 10000
+
+
+def test_decimation_is_phase_locked_and_max_rows_loses_nothing(ring):
+    w = ring.writer()
+    rd4, rd8 = ring.reader(), ring.reader()
+    got4, got8 = [], []
+    k = 0
+    for n in (37, 41, 3, 1, 64, 13, 40, 801):  # 1000 samples in odd chunks
+        w.append(rows_for(k, n))
+        k += n
+        r4 = rd4.read_new(decimate_to_hz=1000)
+        r8 = rd8.read_new(decimate_to_hz=500)
+        assert r4.gap == 0 and r8.gap == 0
+        assert_rows_of(r4)
+        got4.append(r4.k)
+        got8.append(r8.k)
+    np.testing.assert_array_equal(np.concatenate(got4), np.arange(0, 1000, 4))
+    np.testing.assert_array_equal(np.concatenate(got8), np.arange(0, 1000, 8))
+    rd = ring.reader(start=0)
+    parts = []
+    while True:
+        r = rd.read_new(max_rows=7, decimate_to_hz=1000)
+        if r.rows.shape[0] == 0:
+            break
+        assert r.rows.shape[0] <= 7
+        parts.append(r.k)
+    np.testing.assert_array_equal(np.concatenate(parts), np.arange(0, 1000, 4))
+    with pytest.raises(ValueError):
+        rd.read_new(decimate_to_hz=0)
+
+
+def test_attach_rejects_a_foreign_segment():
+    shm = shared_memory.SharedMemory(create=True, size=4096)
+    try:
+        with pytest.raises(ValueError):
+            TelemetryRing.attach(shm.name)
+    finally:
+        shm.close()
+        shm.unlink()
+
+
+def _writer_process(ring_name: str, record_name: str, n_rows: int, batch: int) -> None:
+    ring = TelemetryRing.attach(ring_name)
+    rec = SharedRecord.attach(record_name, ("a", "b", "c", "d"))
+    w = ring.writer()
+    for b in range(n_rows // batch):
+        w.append(rows_for(b * batch, batch))
+        rec.publish(np.full(4, float(b)))
+        if b % 8 == 0:
+            time.sleep(0.0005)
+    ring.close()
+    rec.close()
+
+
+def test_ring_and_record_across_processes():
+    """A spawned writer fills a small ring much faster than real time while this process
+    reads: every row returned is intact (no torn rows), indices increase, and rows + gaps
+    account for every sample; the record's snapshots are never mixed."""
+    n_rows, batch = 120000, 40
+    ring = TelemetryRing.create(capacity=4000)
+    rec = SharedRecord.create(("a", "b", "c", "d"))
+    ctx = mp.get_context("spawn")
+    proc = ctx.Process(target=_writer_process, args=(ring.name, rec.name, n_rows, batch))
+    try:
+        rd = ring.reader(start=0, max_lag_s=0.5)  # 2000 samples
+        proc.start()
+        seen, gaps, last, snaps = 0, 0, -1, 0
+        deadline = time.monotonic() + 120.0
+        while time.monotonic() < deadline:
+            alive = proc.is_alive()
+            r = rd.read_new(max_rows=1500, decimate_to_hz=None)
+            if r.rows.shape[0]:
+                assert_rows_of(r)
+                assert r.k[0] > last and np.all(np.diff(r.k) == 1)
+                last = int(r.k[-1])
+            seen += r.rows.shape[0]
+            gaps += r.gap
+            snap = rec.snapshot()
+            if not math.isnan(snap["a"]):
+                assert snap["a"] == snap["b"] == snap["c"] == snap["d"]
+                snaps += 1
+            if not alive and rd.cursor == ring.write_count:
+                break
+        proc.join(10)
+        assert proc.exitcode == 0
+        assert ring.write_count == n_rows
+        assert seen + gaps == n_rows and last == n_rows - 1
+        assert snaps > 0
+    finally:
+        if proc.is_alive():
+            proc.kill()
+        ring.close()
+        ring.unlink()
+        rec.close()
+        rec.unlink()
+
+
+# ----------------------------------------------------------------------------- loop process
+
+
+@pytest.fixture(scope="module")
+def loop():
+    lp = LoopProcess()
+    client = lp.start(timeout=START_TIMEOUT)
+    yield lp, client
+    assert lp.stop() == 0
+
+
+def stats_index(client) -> int:
+    return client.stats()["sample_index"]
+
+
+def test_loop_starts_runs_and_publishes(loop):
+    lp, client = loop
+    assert lp.ready_info["event"] == "ready" and lp.ready_info["sample_index"] == 40
+    s = client.stats()
+    assert s["state"] == "running" and s["pid"] == lp.pid and lp.is_alive()
+    assert s["heartbeat_age_s"] < 5.0
+    assert s["halted"] is False and s["fault"] is False and s["controller_mode"] == "off"
+    k0 = s["sample_index"]
+    wait_for(lambda: stats_index(client) > k0 + 400, what="the sample index to grow")
+    s2 = client.stats()
+    assert s2["heartbeat"] >= s["heartbeat"] and s2["batches"] > s["batches"]
+    assert s2["compute_us_per_sample"] > 0 and s2["lateness_max_ms"] >= 0
+    # telemetry of the rig resting at home
+    rd = client.reader(start=max(0, s2["sample_index"] - 400))
+    r = rd.read_new(decimate_to_hz=1000)
+    assert r.rows.shape[0] > 0 and np.all(r.k % 4 == 0)
+    np.testing.assert_array_equal(r.column("k"), r.k)
+    np.testing.assert_allclose(r.column("t"), (r.k + 1) * T, rtol=1e-12)
+    np.testing.assert_allclose(r.rows[:, CI["ee_des_x"]:CI["ee_des_x"] + 2],
+                               np.broadcast_to(HOME_POSE, (r.k.size, 2)))
+    err = np.hypot(r.column("ee_est_x") - r.column("ee_des_x"),
+                   r.column("ee_est_y") - r.column("ee_des_y"))
+    np.testing.assert_allclose(r.column("err_est"), err, rtol=1e-12)
+    assert np.all(np.isfinite(r.rows[:, :CI["nis"]]))
+    assert np.all(np.abs(r.column("err_true")) < 0.01)  # at rest, within 10 mm of home
+
+
+def test_command_is_applied_at_a_sample_boundary(loop):
+    _, client = loop
+    k_before = stats_index(client)
+    reply = client.command("set_controller", enabled=True, mode="paper")
+    assert reply["ok"], reply
+    k = reply["k"]
+    assert k >= k_before and k % 40 == 0
+    assert reply["result"] == {"enabled": True, "mode": "paper"}
+    wait_for(lambda: client.ring.write_count > k + 4, what="telemetry past the command")
+    r = client.ring.read(k - 2, k + 2)
+    np.testing.assert_array_equal(r.column("controller_enabled"), [0, 0, 1, 1])
+    np.testing.assert_array_equal(r.column("controller_mode_code"), [0, 0, 1, 1])
+    st = client.command("get_state")["result"]
+    assert st["enabled"] is True and st["mode"] == "paper"
+    assert client.stats()["controller_enabled"] is True
+    off = client.command("set_controller", enabled=False)
+    assert off["ok"] and off["k"] >= k
+
+
+def test_invalid_commands_return_errors_and_change_nothing(loop):
+    _, client = loop
+    before = client.command("get_state")["result"]
+    rejected = client.stats()["commands_rejected"]
+    bad = [
+        ("set_gains", {"P": -1}, "P"),
+        ("set_gains", {"D": "fast"}, "D"),
+        ("set_gains", {"P": 10.0, "D": 500.0}, "D"),  # P valid, D not: P unchanged too
+        ("set_gains", {"Q": 1.0}, "TypeError"),
+        ("set_controller", {"enabled": "yes"}, "enabled"),
+        ("set_controller", {"enabled": True, "mode": "turbo"}, "mode"),
+        ("start_trajectory", {"trajectory": {"type": "circle"}}, "line"),
+        ("start_trajectory", {"trajectory": {"end": (0.5, 0.75)}}, "duration"),
+        ("start_trajectory", {"trajectory": {"end": (0.55, 0.70), "duration": 0.01}}, "limit"),
+        ("start_trajectory", {"trajectory": {"start": (0.3, 0.7), "end": (0.5, 0.75),
+                                             "duration": 1.0}}, "commanded pose"),
+        ("teleport", {}, "unknown command"),
+    ]
+    for name, kw, needle in bad:
+        reply = client.command(name, **kw)
+        assert reply["ok"] is False and reply["k"] is None, (name, kw, reply)
+        assert needle in reply["error"], (name, kw, reply["error"])
+    after = client.command("get_state")["result"]
+    for key in ("P", "D", "K", "mode", "enabled", "trajectory_active", "commanded_pose",
+                "fault"):
+        assert after[key] == before[key], key
+    assert client.stats()["commands_rejected"] == rejected + len(bad)
+    good = client.command("set_gains", P=10.0)
+    assert good["ok"] and good["result"] == {"P": 10.0, "D": before["D"], "K": before["K"]}
+    assert client.command("get_state")["result"]["P"] == 10.0
+    assert client.command("set_gains", P=before["P"])["ok"]
+
+
+def test_trajectory_runs_refuses_a_second_start_and_goes_home(loop):
+    _, client = loop
+    end = (0.45, 0.78)
+    reply = client.command("start_trajectory",
+                           trajectory={"type": "line", "end": end, "duration": 0.3})
+    assert reply["ok"], reply
+    res = reply["result"]
+    assert res["start"] == list(HOME_POSE) and res["end_k"] == reply["k"] + res["samples"]
+    busy = client.command("start_trajectory", trajectory={"end": HOME_POSE, "duration": 0.3})
+    assert busy["ok"] is False and "running" in busy["error"]
+    stop = client.command("stop")  # TODO in the loop: a running motion completes
+    assert stop["ok"] is False and "not implemented" in stop["error"]
+    wait_for(lambda: client.ring.write_count > res["end_k"], what="the end of the motion")
+    assert client.stats()["trajectory_active"] is False
+    r = client.ring.read(reply["k"] - 1, res["end_k"])
+    np.testing.assert_allclose(r.rows[0, CI["ee_des_x"]:CI["ee_des_x"] + 2], HOME_POSE)
+    np.testing.assert_allclose(r.rows[-1, CI["ee_des_x"]:CI["ee_des_x"] + 2], end, atol=1e-12)
+    assert client.command("get_state")["result"]["commanded_pose"] == list(end)
+    home = client.command("home")
+    assert home["ok"] and home["result"]["end"] == list(HOME_POSE)
+    wait_for(lambda: client.ring.write_count > home["result"]["end_k"], what="home")
+    assert client.command("home")["result"] == {"already_home": True}
+    assert client.command("stop")["result"] == {"already_at_rest": True}
+
+
+def test_stalled_reader_gets_a_gap_and_costs_the_loop_nothing(loop):
+    _, client = loop
+    rd = client.reader()
+    o0 = client.stats()["overruns"]
+    t_end = time.monotonic() + 2.0
+    while time.monotonic() < t_end:  # a reader that keeps up
+        r = rd.read_new()
+        assert r.gap == 0
+        time.sleep(0.02)
+    o1 = client.stats()["overruns"]
+    k1 = stats_index(client)
+    time.sleep(2.0)  # the reader stalls
+    o2 = client.stats()["overruns"]
+    assert stats_index(client) > k1  # the loop went on
+    r = rd.read_new()
+    assert r.gap > 0  # more than 1 s behind: skipped ahead
+    assert r.rows.shape[0] <= 1000 + 50  # the newest second at 1 kHz (+ what arrived meanwhile)
+    assert r.k[-1] >= r.k1 - 4 and rd.total_gap == r.gap
+    assert rd.read_new().gap == 0  # caught up again
+    assert o2 - o1 <= (o1 - o0) + 2  # loose: the stall did not add overruns
+
+
+# ----------------------------------------------------------------------------- replay, stop
+
+
+def test_loop_process_matches_an_offline_replay_and_stops_cleanly():
+    """Commands land exactly at the reported sample: replaying them at those samples in an
+    in-process LoopCore (same seed, same 40-sample steps) reproduces the telemetry bit for
+    bit. Then stop() ends the process with exit code 0 and removes the shared memory."""
+    lp = LoopProcess(seed=3)
+    client = lp.start(timeout=START_TIMEOUT)
+    try:
+        log = []
+        for name, kw in (("set_controller", {"enabled": True, "mode": "paper+damping"}),
+                         ("set_gains", {"P": 15.0, "K": 8.0}),
+                         ("start_trajectory", {"trajectory": {"end": (0.47, 0.76),
+                                                              "duration": 0.3}})):
+            reply = client.command(name, **kw)
+            assert reply["ok"], reply
+            log.append((reply["k"], name, kw))
+        n = log[-1][0] + 1600
+        wait_for(lambda: client.ring.write_count >= n, what="telemetry of the motion")
+        live = client.ring.read(0, n)
+        assert live.gap == 0 and live.k[0] == 0
+        ring_name = client.ring.name
+    finally:
+        code = lp.stop()
+    assert code == 0 and not lp.is_alive()
+    with pytest.raises(FileNotFoundError):
+        shared_memory.SharedMemory(name=ring_name)
+    with pytest.raises(RuntimeError):
+        lp.client  # noqa: B018
+    assert lp.stop() == 0  # idempotent
+
+    ring = TelemetryRing.create(capacity=n + 40)
+    try:
+        core = LoopCore(seed=3, writer=ring.writer())
+        pending = list(log)
+        while core.k < n:
+            while pending and pending[0][0] == core.k:
+                _, name, kw = pending.pop(0)
+                assert core.command(name, kw)["ok"]
+            core.step(40)
+        assert not pending
+        offline = ring.read(0, n)
+        np.testing.assert_array_equal(offline.rows, live.rows)
+
+        # fault handling, in process: a faulted sample switches the controller off and
+        # latches; switching on waits for clear_fault
+        assert core.loop.enabled
+        flags = np.array([0, 8, 0], dtype=np.int64)
+        core._account(flags, np.zeros((3, 2)), np.zeros((3, 2)))
+        assert core.fault and not core.loop.enabled and core.fault_samples == 1
+        refused = core.command("set_controller", {"enabled": True})
+        assert refused["ok"] is False and "clear_fault" in refused["error"]
+        assert core.command("clear_fault", {})["result"] == {"cleared": True}
+        assert core.command("set_controller", {"enabled": True})["ok"]
+        core._account(np.zeros(2, dtype=np.int64), np.full((2, 2), np.nan), np.zeros((2, 2)))
+        assert core.fault and not core.loop.enabled and core.flags_latched & 4
+    finally:
+        ring.close()
+        ring.unlink()
+
+
+def test_loop_process_rejects_bad_settings():
+    with pytest.raises(ValueError):
+        LoopProcess(speed=0.0)
+    with pytest.raises(ValueError):
+        LoopProcess(start_method="fork")
+    with pytest.raises(ValueError):
+        LoopProcess(ring_seconds=0.5)
