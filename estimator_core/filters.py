@@ -254,7 +254,7 @@ def model_compensator(basis, *, omega_f_sq: float = 1000.0, two_zeta_f_omega_f: 
 # ---------------------------------------------------------------------------------------------
 # high-pass filters of Fig. 6
 
-HIGHPASS_MAX_HZ = 10.0
+HIGHPASS_MAX_HZ = 2.0  # validated: the closed loop stays stable with corners 0-2 Hz (README)
 BYPASS = (1.0, 0.0, 0.0)  # first-order coefficients of y = x
 
 
@@ -274,7 +274,8 @@ class HighPassParameters:
     acceleration_hz: on the acceleration corrections a_c before they are integrated into s_c
         and s_c' (no drift of s_c after the controller is switched off).
 
-    Each corner must be finite, >= 0 (0 bypasses the filter: y = x) and <= 10 Hz;
+    Each corner must be finite, >= 0 (0 bypasses the filter: y = x) and <= 2 Hz (the range
+    over which the closed loop was checked stable, below the 2.5 Hz mode);
     :meth:`coefficients` also requires it below the Nyquist frequency 0.5/T.
     """
 

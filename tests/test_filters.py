@@ -356,10 +356,10 @@ def test_highpass_parameters_defaults_and_bypass():
     state = np.zeros(1)
     first_order_reset_to_dc(c.gauge, state, 3.0)
     assert state[0] == 0.0
-    c = HighPassParameters(gauge_hz=0.01, velocity_error_hz=0.0, acceleration_hz=10.0)
+    c = HighPassParameters(gauge_hz=0.01, velocity_error_hz=0.0, acceleration_hz=2.0)
     c = c.coefficients(T_RIG)
     np.testing.assert_array_equal(c.velocity_error, [1.0, 0.0, 0.0])
-    np.testing.assert_array_equal(c.acceleration, highpass_coefficients(10.0, T_RIG))
+    np.testing.assert_array_equal(c.acceleration, highpass_coefficients(2.0, T_RIG))
 
 
 def test_tustin_first_order_is_scipy_bilinear():
@@ -430,7 +430,7 @@ def test_compensator_validation_against_the_sample_time():
         CompensatorParameters.from_mode(2.5, float("nan"))
 
 
-@pytest.mark.parametrize("bad", [-0.1, float("nan"), float("inf"), 10.5, "0.1", None])
+@pytest.mark.parametrize("bad", [-0.1, float("nan"), float("inf"), 2.5, 10.5, "0.1", None])
 @pytest.mark.parametrize("field", ["gauge_hz", "velocity_error_hz", "acceleration_hz"])
 def test_highpass_parameters_validation(field, bad):
     with pytest.raises(ParameterError, match=f"HighPassParameters.{field}"):
@@ -438,10 +438,10 @@ def test_highpass_parameters_validation(field, bad):
 
 
 def test_highpass_validation_against_the_sample_time():
-    hp = HighPassParameters(velocity_error_hz=0.05, acceleration_hz=6.0)
+    hp = HighPassParameters(velocity_error_hz=0.05, acceleration_hz=1.5)
     with pytest.raises(ParameterError, match="acceleration_hz.*Nyquist"):
-        hp.coefficients(0.1)  # 0.5/T = 5 Hz
-    hp.coefficients(0.05)  # 0.5/T = 10 Hz: fine
+        hp.coefficients(0.4)  # 0.5/T = 1.25 Hz
+    hp.coefficients(0.2)  # 0.5/T = 2.5 Hz: fine
     with pytest.raises(ParameterError, match="sample time T"):
         hp.coefficients(-1.0)
     for corner in (0.0, -1.0, float("nan"), 2000.0, 3000.0):

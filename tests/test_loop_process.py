@@ -307,7 +307,9 @@ def test_invalid_commands_return_errors_and_change_nothing(loop):
     for key in ("P", "D", "K", "mode", "enabled", "trajectory_active", "commanded_pose",
                 "fault"):
         assert after[key] == before[key], key
-    assert client.stats()["commands_rejected"] == rejected + len(bad)
+    # the statistics are published after each batch, so they may trail the replies by one
+    wait_for(lambda: client.stats()["commands_rejected"] == rejected + len(bad),
+             what="the rejected-command counter")
     good = client.command("set_gains", P=10.0)
     assert good["ok"] and good["result"] == {"P": 10.0, "D": before["D"], "K": before["K"]}
     assert client.command("get_state")["result"]["P"] == 10.0
@@ -327,7 +329,7 @@ def test_trajectory_runs_refuses_a_second_start_and_goes_home(loop):
     stop = client.command("stop")  # TODO in the loop: a running motion completes
     assert stop["ok"] is False and "not implemented" in stop["error"]
     wait_for(lambda: client.ring.write_count > res["end_k"], what="the end of the motion")
-    assert client.stats()["trajectory_active"] is False
+    wait_for(lambda: client.stats()["trajectory_active"] is False, what="motion flag")
     r = client.ring.read(reply["k"] - 1, res["end_k"])
     np.testing.assert_allclose(r.rows[0, CI["ee_des_x"]:CI["ee_des_x"] + 2], HOME_POSE)
     np.testing.assert_allclose(r.rows[-1, CI["ee_des_x"]:CI["ee_des_x"] + 2], end, atol=1e-12)
