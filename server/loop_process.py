@@ -36,6 +36,7 @@ and keeps answering commands; nothing crashes the process short of a kill.
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
 import gc
 import itertools
@@ -709,11 +710,13 @@ class LoopProcess:
             raise
         self._client = LoopClient(self._cmd_q, self._reply_q, self._stats.name,
                                   self._ring.name, self.is_alive)
+        atexit.register(self.stop)  # before multiprocessing's own exit hook kills daemons
         return self._client
 
     def stop(self, timeout: float = 10.0) -> int | None:
         """Stop the loop (clean shutdown command, then terminate/kill if needed), release the
         shared memory. Returns the exit code (0: clean). Idempotent."""
+        atexit.unregister(self.stop)
         proc = self._proc
         if proc is not None and proc.is_alive():
             try:

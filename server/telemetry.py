@@ -42,6 +42,7 @@ A slow reader never blocks the writer: :meth:`RingReader.read_new` skips ahead t
 from __future__ import annotations
 
 import os
+import time
 from multiprocessing import shared_memory
 from typing import NamedTuple
 
@@ -352,15 +353,27 @@ class SharedRecord:
         self._values[:] = v
         self._seq[0] = s + 2
 
-    def snapshot(self, retries: int = 1000) -> dict[str, float]:
-        for _ in range(retries):
+    def snapshot(self, timeout: float = 1.0) -> dict[str, float]:
+        """A consistent copy of the values. The writer may be descheduled in the middle of a
+        publish (odd sequence): after a few spins the reader sleeps briefly between tries;
+        TimeoutError only if no consistent copy was seen for ``timeout`` s."""
+        deadline = None
+        tries = 0
+        while True:
             s1 = int(self._seq[0])
-            if s1 & 1:
-                continue
-            v = self._values.copy()
-            if int(self._seq[0]) == s1:
-                return dict(zip(self.fields, v.tolist(), strict=True))
-        raise TimeoutError("shared record kept changing (writer too fast?)")
+            if not s1 & 1:
+                v = self._values.copy()
+                if int(self._seq[0]) == s1:
+                    return dict(zip(self.fields, v.tolist(), strict=True))
+            tries += 1
+            if tries > 50:
+                now = time.monotonic()
+                if deadline is None:
+                    deadline = now + timeout
+                elif now > deadline:
+                    raise TimeoutError("shared record: no consistent snapshot (writer stuck "
+                                       "in a publish?)")
+                time.sleep(50e-6)
 
     def close(self) -> None:
         self._seq = self._values = None
