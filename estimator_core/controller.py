@@ -221,6 +221,13 @@ def rigid_feedthrough_into(s, x_10, x_20, l_J, l_2, L, D):
     D[0, 1] = -k * c2 / d
     D[1, 0] = -cross
     D[1, 1] = cross
+    return condition_2x2(D)
+
+
+@njit
+def condition_2x2(D):
+    """2-norm condition number of a 2 x 2 matrix (inf where singular or non-finite); the
+    kernel twin of ``kinematics._condition``."""
     frob2 = D[0, 0] ** 2 + D[0, 1] ** 2 + D[1, 0] ** 2 + D[1, 1] ** 2
     det = abs(D[0, 0] * D[1, 1] - D[0, 1] * D[1, 0])
     if not det > 0.0:
@@ -285,11 +292,7 @@ def controller_step(kp, cs, p_est, v_est, p_des, v_des, s_est, xi_dot, gamma, cm
         for a in range(2):
             for b in range(2):
                 D[a, b] = kp.table_D[j, a, b]
-        det_ = D[0, 0] * D[1, 1] - D[0, 1] * D[1, 0]
-        frob2 = D[0, 0] ** 2 + D[0, 1] ** 2 + D[1, 0] ** 2 + D[1, 1] ** 2
-        cond = (np.inf if det_ == 0.0 else
-                (frob2 + np.sqrt(max(frob2 * frob2 - 4.0 * det_ * det_, 0.0)))
-                / (2.0 * abs(det_)))
+        cond = condition_2x2(D)
     elif inputs_ok:
         cond = rigid_feedthrough_into(s_est, v[_X10], v[_X20], v[_LJ], v[_L2], v[_L], D)
     else:

@@ -81,12 +81,9 @@ def bench_emulator(n_modes: int, batches: int = DEFAULT_BATCHES, batch: int = DE
         t0 = time.perf_counter()
         emu.run(chunk)
         per_step[i] = (time.perf_counter() - t0) / batch * 1e6
-    p10, median, p90 = np.percentile(per_step, [10.0, 50.0, 90.0])
     return {
         "n_modes": int(n_modes),
-        "us_per_step": float(median),
-        "us_per_step_p10": float(p10),
-        "us_per_step_p90": float(p90),
+        **_timing(per_step),
         "batches": batches,
         "batch_samples": batch,
         "steps": batches * batch,
@@ -97,13 +94,7 @@ def emulator_part(n_modes: int) -> Callable[[int], dict]:
     """A bench part: ``emulator<n>_us_per_step`` (median) and its p10/p90."""
 
     def part(repeats: int) -> dict:
-        r = bench_emulator(n_modes, batches=repeats)
-        prefix = f"emulator{n_modes}"
-        return {
-            f"{prefix}_us_per_step": r["us_per_step"],
-            f"{prefix}_us_per_step_p10": r["us_per_step_p10"],
-            f"{prefix}_us_per_step_p90": r["us_per_step_p90"],
-        }
+        return _prefixed(f"emulator{n_modes}", bench_emulator(n_modes, batches=repeats))
 
     return part
 
@@ -119,9 +110,17 @@ def estimator_parameters(n_modes: int) -> EstimatorParameters:
     return EstimatorParameters(dae=DaeUkfParameters(n_modes=n_modes))
 
 
-def _percentiles(per_step: np.ndarray) -> tuple[float, float, float]:
+def _timing(per_step: np.ndarray) -> dict:
+    """``us_per_step`` (median) with ``_p10`` and ``_p90`` beside it."""
     p10, median, p90 = np.percentile(per_step, [10.0, 50.0, 90.0])
-    return float(p10), float(median), float(p90)
+    return {"us_per_step": float(median), "us_per_step_p10": float(p10),
+            "us_per_step_p90": float(p90)}
+
+
+def _prefixed(prefix: str, timing: dict) -> dict:
+    """The timing keys of a part under its public names (``<prefix>_us_per_step`` ...)."""
+    return {f"{prefix}_{k}": timing[k] for k in ("us_per_step", "us_per_step_p10",
+                                                 "us_per_step_p90")}
 
 
 def bench_estimator(n_modes: int, batches: int = DEFAULT_BATCHES, batch: int = DEFAULT_BATCH,
@@ -157,12 +156,9 @@ def bench_estimator(n_modes: int, batches: int = DEFAULT_BATCHES, batch: int = D
         t0 = time.perf_counter()
         est.run(s_chunk, k_chunk)
         per_step[i] = (time.perf_counter() - t0) / batch * 1e6
-    p10, median, p90 = _percentiles(per_step)
     return {
         "n_modes": int(n_modes),
-        "us_per_step": median,
-        "us_per_step_p10": p10,
-        "us_per_step_p90": p90,
+        **_timing(per_step),
         "batches": batches,
         "batch_samples": batch,
         "steps": batches * batch,
@@ -189,12 +185,9 @@ def bench_filterpy_reference(n_modes: int = 1, samples: int | None = None) -> di
         t0 = time.perf_counter()
         ee_ref[k] = ref.step(S[k + 1], K[k + 1])
         per_step[k] = (time.perf_counter() - t0) * 1e6
-    p10, median, p90 = _percentiles(per_step)
     return {
         "n_modes": int(n_modes),
-        "us_per_step": median,
-        "us_per_step_p10": p10,
-        "us_per_step_p90": p90,
+        **_timing(per_step),
         "steps": n,
         "max_ee_difference_m": float(np.max(np.linalg.norm(ee_ref - ee_est, axis=1))),
     }
@@ -208,18 +201,11 @@ def estimator_part(n_modes: int, with_filterpy: bool = False) -> Callable[[int],
 
     def part(repeats: int) -> dict:
         r = bench_estimator(n_modes, batches=repeats)
-        prefix = "estimator" if n_modes == 1 else f"estimator{n_modes}"
-        out = {
-            f"{prefix}_us_per_step": r["us_per_step"],
-            f"{prefix}_us_per_step_p10": r["us_per_step_p10"],
-            f"{prefix}_us_per_step_p90": r["us_per_step_p90"],
-        }
+        out = _prefixed("estimator" if n_modes == 1 else f"estimator{n_modes}", r)
         if with_filterpy:
             fp = bench_filterpy_reference(n_modes)
             out.update({
-                "filterpy_reference_us_per_step": fp["us_per_step"],
-                "filterpy_reference_us_per_step_p10": fp["us_per_step_p10"],
-                "filterpy_reference_us_per_step_p90": fp["us_per_step_p90"],
+                **_prefixed("filterpy_reference", fp),
                 "filterpy_reference_steps": fp["steps"],
                 "speedup_vs_filterpy": fp["us_per_step"] / r["us_per_step"],
                 "filterpy_max_ee_difference_m": fp["max_ee_difference_m"],
@@ -267,8 +253,7 @@ def bench_closed_loop(batches: int = DEFAULT_BATCHES, batch: int = DEFAULT_BATCH
         t0 = time.perf_counter()
         step()
         per_step[i] = (time.perf_counter() - t0) / batch * 1e6
-    p10, median, p90 = _percentiles(per_step)
-    return {"us_per_step": median, "us_per_step_p10": p10, "us_per_step_p90": p90}
+    return _timing(per_step)
 
 
 def bench_controller(batches: int = DEFAULT_BATCHES, batch: int = DEFAULT_BATCH) -> dict:
@@ -302,23 +287,14 @@ def bench_controller(batches: int = DEFAULT_BATCHES, batch: int = DEFAULT_BATCH)
         if i >= DEFAULT_WARMUP:
             per_step[i - DEFAULT_WARMUP] = dt
         pos += batch
-    p10, median, p90 = _percentiles(per_step)
-    return {"us_per_step": median, "us_per_step_p10": p10, "us_per_step_p90": p90}
+    return _timing(per_step)
 
 
 def controller_part(repeats: int) -> dict:
     """``controller_us_per_step`` and ``closed_loop_us_per_step`` (target <= 25 µs, i.e.
     >= 10x real time at T = 250 µs), each with p10/p90."""
-    ctl = bench_controller(batches=repeats)
-    cl = bench_closed_loop(batches=repeats)
-    return {
-        "controller_us_per_step": ctl["us_per_step"],
-        "controller_us_per_step_p10": ctl["us_per_step_p10"],
-        "controller_us_per_step_p90": ctl["us_per_step_p90"],
-        "closed_loop_us_per_step": cl["us_per_step"],
-        "closed_loop_us_per_step_p10": cl["us_per_step_p10"],
-        "closed_loop_us_per_step_p90": cl["us_per_step_p90"],
-    }
+    return {**_prefixed("controller", bench_controller(batches=repeats)),
+            **_prefixed("closed_loop", bench_closed_loop(batches=repeats))}
 
 
 BENCH_PARTS: dict[str, Callable[[int], dict]] = {

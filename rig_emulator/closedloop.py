@@ -55,7 +55,7 @@ from .emulator import (
     allocate_emulator_batch,
     emulate_sample_into,
 )
-from .openloop import OpenLoopRun, feedforward_commands
+from .openloop import OpenLoopRun, feedforward_commands, held_commands
 from .sensors import SensorParameters
 
 FLAG_FAULT = 8  # a non-finite command was replaced by the feedforward
@@ -231,6 +231,7 @@ class ClosedLoop:
         self._ff = None
         self._ref = None
         self._k_ff = 0
+        self.newton_nonconverged = 0  # emulator closures that did not converge
 
     # -- commands ------------------------------------------------------------------------
     def set_controller(self, enabled: bool, mode: str | None = None) -> None:
@@ -293,9 +294,7 @@ class ClosedLoop:
         self._ref = self._planned_response(traj, ff) if traj is not trajectory else None
         self.set_parameters(self.params)
         self._ff = ff
-        self._cmds = np.concatenate([feedforward_commands(ff),
-                                     np.stack([ff.s_d, ff.sd_d, ff.sdd_d], axis=1)[-1:]])
-        self._cmds[-1, 1:] = 0.0  # at rest after the last sample
+        self._cmds = held_commands(ff)
         self._k_ff = 0
         return traj
 
@@ -339,7 +338,7 @@ class ClosedLoop:
             est.tuning, est._w, est.counts, self._kp, cs, self._lw, ff_cmd, ff_next, p_ref,
             v_ref, xi_ref, emu_out, est_out, ctl_out)
         emu._k += n
-        emu._bad = getattr(emu, "_bad", 0) + int(bad)
+        self.newton_nonconverged += int(bad)
         self._k_ff += n
         return emu_out, est_out, ctl_out, p_des, v_des
 
@@ -441,18 +440,20 @@ def simulate_closed_loop(trajectory: Trajectory, config: ClosedLoopConfig,
     emu, est = loop.emulator, loop.estimator
     truth0, meas0 = emu.truth(), loop.initial_measurement
     t0 = time.perf_counter()
+    light: dict[str, list] = {k: [] for k in ("ee_true", "ee_est", "cmd", "corr", "flags", "res",
+                                              "eres", "p_des")}
+
+    def keep(e, s, c, p):
+        for k, v in zip(light, (e.ee, s.ee, c.cmd, c.corr, c.flags, e.residual, s.residual, p),
+                        strict=True):
+            light[k].append(v)
+
     e, s, c, p_des, _ = loop.advance(n_traj)
-    light = {k: [v] for k, v in (("ee_true", e.ee), ("ee_est", s.ee), ("cmd", c.cmd),
-                                 ("corr", c.corr), ("flags", c.flags), ("res", e.residual),
-                                 ("eres", s.residual), ("p_des", p_des))}
+    keep(e, s, c, p_des)
     done = n_traj
     while done < n_total:
         n = min(chunk, n_total - done)
-        e2, s2, c2, p2, _ = loop.advance(n)
-        for k, v in (("ee_true", e2.ee), ("ee_est", s2.ee), ("cmd", c2.cmd), ("corr", c2.corr),
-                     ("flags", c2.flags), ("res", e2.residual), ("eres", s2.residual),
-                     ("p_des", p2)):
-            light[k].append(v)
+        keep(*loop.advance(n)[:4])
         done += n
     wall = time.perf_counter() - t0
     cat = {k: np.concatenate(v) for k, v in light.items()}
@@ -468,7 +469,7 @@ def simulate_closed_loop(trajectory: Trajectory, config: ClosedLoopConfig,
         q=first(truth0.q, e.q), qd=first(truth0.qd, e.qd), kappa_true=first(truth0.kappa, e.kappa),
         kappa_meas=first(meas0.kappa, e.kappa_meas),
         residual=np.concatenate([[truth0.residual], e.residual]),
-        newton_nonconverged=int(getattr(emu, "_bad", 0)),
+        newton_nonconverged=loop.newton_nonconverged,
         work=np.concatenate([[0.0], e.work]),
         drive_force=first(e.force[0] if n_traj else np.zeros(2), e.force), wall_s=wall)
     return ClosedLoopRun(
@@ -483,7 +484,7 @@ def simulate_closed_loop(trajectory: Trajectory, config: ClosedLoopConfig,
         flags=first(0, cat["flags"]).astype(np.int64),
         residual=first(truth0.residual, cat["res"]),
         estimator_residual=first(0.0, cat["eres"]),
-        newton_nonconverged=int(getattr(emu, "_bad", 0)), wall_s=wall)
+        newton_nonconverged=loop.newton_nonconverged, wall_s=wall)
 
 
 STABILITY_P = (1.0, 5.0, 10.0, 20.0)  # s^-2, the grid

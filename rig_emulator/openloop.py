@@ -106,6 +106,14 @@ def feedforward_commands(ff: Feedforward) -> np.ndarray:
     return np.ascontiguousarray(np.stack([ff.s_d, ff.sd_d, ff.sdd_d], axis=1)[:-1])
 
 
+def held_commands(ff: Feedforward) -> np.ndarray:
+    """Drive commands (N+1, 3, 2) for samples 0..N: the feedforward, then its last pose at rest
+    (what a loop holds once the trajectory is over)."""
+    cmds = np.ascontiguousarray(np.stack([ff.s_d, ff.sd_d, ff.sdd_d], axis=1))
+    cmds[-1, 1:] = 0.0
+    return cmds
+
+
 def simulate_open_loop(trajectory: Trajectory, config: EmulatorConfig,
                        rng: np.random.Generator) -> OpenLoopRun:
     """Start at rest at the trajectory's first point and apply the rigid feedforward."""

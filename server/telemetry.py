@@ -150,17 +150,11 @@ class TelemetryRing:
     def close(self) -> None:
         """Detach this process (the arrays of this object become unusable)."""
         self._hdr = self._rate = self._data = None  # release the buffer exports first
-        try:
-            self._shm.close()
-        except BufferError:  # a caller still holds a view; the mapping goes with the process
-            pass
+        _detach(self._shm)
 
     def unlink(self) -> None:
         """Remove the segment (owner only); attached processes keep their mapping."""
-        try:
-            self._shm.unlink()
-        except FileNotFoundError:
-            pass
+        _remove(self._shm)
 
     # -- counters ----------------------------------------------------------------------------
     @property
@@ -376,14 +370,22 @@ class SharedRecord:
                 time.sleep(50e-6)
 
     def close(self) -> None:
-        self._seq = self._values = None
-        try:
-            self._shm.close()
-        except BufferError:
-            pass
+        self._seq = self._values = None  # release the buffer exports first
+        _detach(self._shm)
 
     def unlink(self) -> None:
-        try:
-            self._shm.unlink()
-        except FileNotFoundError:
-            pass
+        _remove(self._shm)
+
+
+def _detach(shm) -> None:
+    try:
+        shm.close()
+    except BufferError:  # a caller still holds a view; the mapping goes with the process
+        pass
+
+
+def _remove(shm) -> None:
+    try:
+        shm.unlink()
+    except FileNotFoundError:
+        pass

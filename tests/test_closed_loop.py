@@ -18,7 +18,7 @@ from estimator_core.params import RigParameters
 from estimator_core.trajectories import default_line, feedforward
 from rig_emulator.closedloop import ClosedLoopConfig, simulate_closed_loop
 from rig_emulator.emulator import EmulatorConfig
-from rig_emulator.openloop import feedforward_commands, simulate_open_loop
+from rig_emulator.openloop import held_commands, simulate_open_loop
 
 RIG = RigParameters()
 LINE = default_line()
@@ -32,9 +32,7 @@ _RUNS: dict[tuple, types.SimpleNamespace] = {}
 def _commands_with_corrections(run) -> tuple[np.ndarray, np.ndarray]:
     """(feedforward + correction, applied command) per sample of the run, (N, 3, 2) each."""
     ff = feedforward(RIG, run.trajectory, RIG.T)
-    cmds = np.concatenate([feedforward_commands(ff),
-                           np.stack([ff.s_d, ff.sd_d, ff.sdd_d], axis=1)[-1:]])
-    cmds[-1, 1:] = 0.0  # at rest after the last sample
+    cmds = held_commands(ff)
     n = run.t.size - 1
     ff_k = cmds[np.minimum(np.arange(n), cmds.shape[0] - 1)]
     return ff_k + run.corr[:n], run.cmd[:n]
