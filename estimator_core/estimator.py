@@ -178,6 +178,24 @@ class Estimator:
         self.counts = np.zeros(6, dtype=np.int64)
         self._initialised = False
 
+    def retune(self, params: EstimatorParameters) -> None:
+        """New noise settings (Q, R, sigma_m, gate, ...) from the next step on; the state and
+        covariances carry on. The model's structure (modes, family, gauges, integrator, sample
+        time) must stay the same: that needs a new Estimator."""
+        if not isinstance(params, EstimatorParameters):
+            raise TypeError(f"params must be an EstimatorParameters, got "
+                            f"{type(params).__name__}")
+        old, new = self.params.dae, params.dae
+        for name in ("n_modes", "family", "used_gauges", "used_integrator", "T"):
+            if getattr(old, name) != getattr(new, name):
+                raise ParameterError(f"retune cannot change {name} ({getattr(old, name)!r} -> "
+                                     f"{getattr(new, name)!r}); build a new Estimator")
+        if params.actuator.T != self.params.actuator.T:
+            raise ParameterError("retune cannot change the actuator filters' sample time")
+        tuning = make_tuning(new, self.c.C_kappa)
+        am = actuator_model(params.actuator)
+        self.params, self.tuning, self._am = params, tuning, am
+
     def reset(self, s_meas: np.ndarray) -> None:
         """Start at rest, undeformed, at the measured drive positions."""
         s0 = np.asarray(s_meas, dtype=float).reshape(2)

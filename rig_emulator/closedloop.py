@@ -18,6 +18,7 @@ real-time service drive with the same kernels.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field, replace
 from typing import NamedTuple
@@ -197,6 +198,157 @@ class ClosedLoopConfig:
             raise ValueError(f"shaper must be one of {SHAPER_KINDS}, got {self.shaper!r}")
 
 
+@dataclass(frozen=True, eq=False)
+class TrajectoryPlan:
+    """A trajectory ready to be committed to a :class:`ClosedLoop`: the trajectory as asked,
+    the one commanded (shaped, or the same), its sampled feedforward, the D_r table and the
+    planned response the controller tracks (None: track the rigid path). Picklable, so a
+    server process can prepare it and send it to the loop process."""
+
+    trajectory: Trajectory
+    commanded: Trajectory
+    ff: object  # estimator_core.trajectories.Feedforward
+    table: tuple[np.ndarray, np.ndarray]
+    reference: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+    shaper: str
+
+    @property
+    def duration(self) -> float:
+        return float(self.commanded.total_duration)
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.ff.t.size - 1)
+
+
+def _simulate_model(config: ClosedLoopConfig, basis, ee_start, cmds: np.ndarray):
+    """The estimator's own model (nominal rig, clean sensors, the same drive model) at rest at
+    ``ee_start`` under the drive commands ``cmds`` (N, 3, 2): (ee, ee', q_e1') at samples
+    0..N."""
+    rig = config.emulator.rig
+    cfg = replace(config.emulator, rig=rig, n_modes=basis.n_modes, family=basis.family,
+                  ei_scale=1.0, ee_mass_scale=1.0, sensors=SensorParameters.clean())
+    model = RigEmulator(cfg, np.random.default_rng(0), ee_start=tuple(ee_start), basis=basis)
+    t0 = model.truth()
+    _, truth = model.run(cmds)
+    ee = np.concatenate([t0.ee[None], truth.ee])
+    ev = np.concatenate([t0.ee_vel[None], truth.ee_vel])
+    xi = np.concatenate([[t0.qd[2]], truth.qd[:, 2]])
+    return ee, ev, xi
+
+
+def planned_response(config: ClosedLoopConfig, basis, traj: Trajectory, ff):
+    """With a shaper the planned end-effector motion is not the rigid path: the shaped
+    feedforward deflects the link on purpose and lets the deflection cancel at the end. The
+    reference the controller tracks is then the estimator's own model under the shaped
+    commands: (ee, ee', q_e1') per sample, so the feedback acts only on what the model did not
+    plan."""
+    return _simulate_model(config, basis, np.asarray(traj.start_point, dtype=float),
+                           feedforward_commands(ff))
+
+
+def plan_trajectory(config: ClosedLoopConfig, basis, trajectory: Trajectory,
+                    shaper: str | None = None) -> TrajectoryPlan:
+    """Shape (``shaper``: one of SHAPER_KINDS, None: the config's), sample and validate
+    ``trajectory`` (raises TrajectoryError before anything changes), and simulate the planned
+    response when shaped. Touches no loop state; ~30 ms with a shaper (the model run)."""
+    kind = config.shaper if shaper is None else shaper
+    if kind not in SHAPER_KINDS:
+        raise ValueError(f"shaper must be one of {SHAPER_KINDS}, got {kind!r}")
+    rig = config.emulator.rig
+    traj = trajectory
+    if kind != "none":
+        end = tuple(np.asarray(trajectory.end_point, dtype=float))
+        traj = shaped(trajectory, model_shaper(kind, basis, end))
+    ff = feedforward(rig, traj, rig.T)
+    table = feedthrough_table(rig, traj)
+    reference = planned_response(config, basis, traj, ff) if kind != "none" else None
+    return TrajectoryPlan(trajectory=trajectory, commanded=traj, ff=ff, table=table,
+                          reference=reference, shaper=kind)
+
+
+def _smoothstep(u):
+    """10u^3 - 15u^4 + 6u^5 and its first two derivatives, u clipped to [0, 1]."""
+    u = np.clip(u, 0.0, 1.0)
+    return (u ** 3 * (10.0 - 15.0 * u + 6.0 * u * u), 30.0 * u * u * (1.0 - u) ** 2,
+            60.0 * u * (1.0 - u) * (1.0 - 2.0 * u))
+
+
+@dataclass(frozen=True, eq=False)
+class StoppingTrajectory:
+    """``base`` from its time ``t0`` on, with its clock slowed to a halt: base time
+    t0 + sigma(t), sigma' = 1 - smoothstep(t / duration), so sigma(duration) = duration / 2.
+    Position, velocity (x sigma') and acceleration (x sigma'^2 plus the path velocity x
+    sigma'') are continuous with the base at t = 0, and zero velocity and acceleration from
+    t = duration on. The points are the base's own (already validated) path points."""
+
+    base: Trajectory
+    t0: float
+    duration: float
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.duration, (int, float)) and math.isfinite(self.duration)
+                and STOP_MIN_S <= self.duration <= STOP_MAX_S):
+            raise ValueError(f"stop duration must be in [{STOP_MIN_S:g}, {STOP_MAX_S:g}] s, "
+                             f"got {self.duration!r}")
+        if not (math.isfinite(self.t0) and 0.0 <= self.t0 <= self.base.total_duration + 1e-9):
+            raise ValueError(f"stop time t0 = {self.t0!r} is outside the base trajectory")
+
+    def _sigma(self, t):
+        tau = np.asarray(t, dtype=float)
+        d = self.duration
+        u = np.clip(tau / d, 0.0, 1.0)
+        # sigma = integral of (1 - S(u)) d t, S = 10u^3 - 15u^4 + 6u^5
+        integral_s = d * u ** 4 * (2.5 - 3.0 * u + u * u)
+        sigma = np.where(tau < d, tau - integral_s, 0.5 * d)
+        S, Sp, _ = _smoothstep(u)
+        rate = np.where(tau < d, 1.0 - S, 0.0)
+        rate_d = np.where(tau < d, -Sp / d, 0.0)
+        return sigma, rate, rate_d
+
+    @property
+    def total_duration(self) -> float:
+        return float(self.duration)
+
+    @property
+    def motion_start(self) -> float:
+        return 0.0
+
+    @property
+    def motion_end(self) -> float:
+        return float(self.duration)
+
+    @property
+    def start_point(self) -> np.ndarray:
+        return np.asarray(self.base.sample(np.array([self.t0]))[0][0])
+
+    @property
+    def end_point(self) -> np.ndarray:
+        return np.asarray(self.base.sample(np.array([self._end_time]))[0][0])
+
+    @property
+    def _end_time(self) -> float:
+        return min(self.t0 + 0.5 * self.duration, float(self.base.total_duration))
+
+    def sample(self, t):
+        sigma, rate, rate_d = self._sigma(t)
+        tb = np.minimum(self.t0 + sigma, float(self.base.total_duration))
+        past = (self.t0 + sigma) >= float(self.base.total_duration)
+        pos, vel, acc = self.base.sample(tb)
+        r = np.where(past, 0.0, rate)[..., None]
+        rd = np.where(past, 0.0, rate_d)[..., None]
+        return pos, vel * r, acc * r * r + vel * rd
+
+    def path_point(self, p):
+        q = np.asarray(p, dtype=float)
+        t = self.t0 + q * (self._end_time - self.t0)
+        return self.base.sample(np.atleast_1d(t))[0].reshape(*q.shape, 2)
+
+
+STOP_MIN_S = 0.05
+STOP_MAX_S = 5.0
+
+
 class ClosedLoop:
     """Block diagram of Fig. 6 with explicit state: emulator, estimator, controller.
 
@@ -231,6 +383,7 @@ class ClosedLoop:
         self._ff = None
         self._ref = None
         self._k_ff = 0
+        self._plan: TrajectoryPlan | None = None
         self.newton_nonconverged = 0  # emulator closures that did not converge
 
     # -- commands ------------------------------------------------------------------------
@@ -256,47 +409,66 @@ class ClosedLoop:
             old[...] = new
         self.params, self.compensator = params, comp
 
-    def shaper_for(self, trajectory: Trajectory) -> Shaper:
+    def shaper_for(self, trajectory: Trajectory, kind: str | None = None) -> Shaper:
         """The configured shaper for the model's first mode at the trajectory's end pose (the
-        feedback then tracks the model's planned response, see :meth:`_planned_response`, so
+        feedback then tracks the model's planned response, see :func:`planned_response`, so
         the open-loop mode is the one to shape for)."""
         end = tuple(np.asarray(trajectory.end_point, dtype=float))
-        return model_shaper(self.config.shaper, self.estimator.basis, end)
+        return model_shaper(self.config.shaper if kind is None else kind,
+                            self.estimator.basis, end)
 
-    def _planned_response(self, traj: Trajectory, ff) -> tuple[np.ndarray, ...]:
-        """With a shaper the planned end-effector motion is not the rigid path: the shaped
-        feedforward deflects the link on purpose and lets the deflection cancel at the end. The
-        reference the controller tracks is then the estimator's own model (nominal rig, clean
-        sensors, the same drive model) under the shaped commands: (ee, ee', q_e1') per sample,
-        so the feedback acts only on what the model did not plan."""
-        basis = self.estimator.basis
-        cfg = replace(self.config.emulator, rig=self.rig, n_modes=basis.n_modes,
-                      family=basis.family, ei_scale=1.0, ee_mass_scale=1.0,
-                      sensors=SensorParameters.clean())
-        model = RigEmulator(cfg, np.random.default_rng(0),
-                            ee_start=tuple(np.asarray(traj.start_point, dtype=float)),
-                            basis=basis)
-        t0 = model.truth()
-        _, truth = model.run(feedforward_commands(ff))
-        ee = np.concatenate([t0.ee[None], truth.ee])
-        ev = np.concatenate([t0.ee_vel[None], truth.ee_vel])
-        xi = np.concatenate([[t0.qd[2]], truth.qd[:, 2]])
-        return ee, ev, xi
+    def prepare(self, trajectory: Trajectory, shaper: str | None = None) -> TrajectoryPlan:
+        """Everything :meth:`commit` needs, computed without touching the loop's state (see
+        :func:`plan_trajectory`)."""
+        return plan_trajectory(self.config, self.estimator.basis, trajectory, shaper)
+
+    def commit(self, plan: TrajectoryPlan) -> Trajectory:
+        """Use a prepared plan from the next sample on (cheap: no simulation, no validation
+        beyond the plan's type). Returns the trajectory actually commanded."""
+        if not isinstance(plan, TrajectoryPlan):
+            raise TypeError(f"commit needs a TrajectoryPlan, got {type(plan).__name__}")
+        self._table = plan.table
+        self._ref = plan.reference
+        self.set_parameters(self.params)
+        self._ff = plan.ff
+        self._cmds = held_commands(plan.ff)
+        self._k_ff = 0
+        self._plan = plan
+        return plan.commanded
 
     def start(self, trajectory: Trajectory) -> Trajectory:
         """Use ``trajectory`` (shaped by the configured shaper) from the next sample on.
         Returns the trajectory actually commanded."""
-        traj = trajectory
-        if self.config.shaper != "none":
-            traj = shaped(trajectory, self.shaper_for(trajectory))
-        ff = feedforward(self.rig, traj, self.rig.T)
-        self._table = feedthrough_table(self.rig, traj)
-        self._ref = self._planned_response(traj, ff) if traj is not trajectory else None
-        self.set_parameters(self.params)
-        self._ff = ff
-        self._cmds = held_commands(ff)
-        self._k_ff = 0
-        return traj
+        return self.commit(self.prepare(trajectory))
+
+    @property
+    def feedforward_time(self) -> float:
+        """Time [s] into the committed plan's feedforward of the next sample."""
+        return self._k_ff * self.rig.T
+
+    def plan_stop(self, duration: float) -> TrajectoryPlan:
+        """A smooth stop along the committed path from the next sample on: the path's time
+        runs on with rate 1 - smoothstep(t / duration), so position, velocity and acceleration
+        stay continuous and the drives come to rest after ``duration`` s, half of it further
+        along the path (see :class:`StoppingTrajectory`). With a planned response the
+        reference is re-simulated for the commands actually given."""
+        if self._ff is None:
+            raise RuntimeError("call start() with a trajectory first")
+        plan = self._plan
+        t0 = min(self.feedforward_time, plan.commanded.total_duration)
+        stopping = StoppingTrajectory(plan.commanded, t0, duration)
+        ff = feedforward(self.rig, stopping, self.rig.T)  # stays on the validated path
+        reference = None
+        if plan.reference is not None:
+            done = plan.ff.t.size if self._k_ff >= plan.ff.t.size else self._k_ff
+            cmds = np.concatenate([feedforward_commands(plan.ff)[:done],
+                                   feedforward_commands(ff)])
+            start = tuple(np.asarray(plan.commanded.start_point, dtype=float))
+            ee, ev, xi = _simulate_model(self.config, self.estimator.basis, start, cmds)
+            reference = (ee[done:], ev[done:], xi[done:])
+        return TrajectoryPlan(trajectory=stopping, commanded=stopping, ff=ff,
+                              table=feedthrough_table(self.rig, stopping), reference=reference,
+                              shaper="none")
 
     # -- stepping ------------------------------------------------------------------------
     def advance(self, n: int) -> tuple[EmulatorBatch, EstimatorBatch, ControlBatch, np.ndarray,

@@ -50,6 +50,7 @@ import numpy as np
 
 SAMPLE_RATE_HZ = 4000.0  # 1 / T, T = 0.25 ms
 DEFAULT_RING_SECONDS = 30.0
+MAX_DRAWN_MODES = 10  # estimator_core.modes.MAX_MODES
 
 TELEMETRY_CHANNELS: tuple[str, ...] = (
     "k", "t",
@@ -59,8 +60,14 @@ TELEMETRY_CHANNELS: tuple[str, ...] = (
     "kappa_est_1", "kappa_est_2", "kappa_est_3",
     "kappa_true_1", "kappa_true_2", "kappa_true_3",
     "s1_meas", "s2_meas", "s1_est", "s2_est", "s1_corr", "s2_corr",
-    "controller_enabled", "controller_mode_code", "flags", "nis",
+    "controller_enabled", "controller_mode_code", "flags", "nis", "nees", "loop_mode_code",
+    # generalised coordinates for drawing the deformed link (NaN beyond the model's modes)
+    "s1_true", "s2_true", "alpha1_true", "alpha2_true",
+    *(f"qe_true_{i}" for i in range(1, MAX_DRAWN_MODES + 1)),
+    "alpha1_est", "alpha2_est",
+    *(f"qe_est_{i}" for i in range(1, MAX_DRAWN_MODES + 1)),
 )
+LOOP_MODES: tuple[str, ...] = ("idle", "running", "fault")  # loop_mode_code
 CHANNEL_INDEX: dict[str, int] = {name: i for i, name in enumerate(TELEMETRY_CHANNELS)}
 
 _MAGIC = 0x464C5852494754  # "FLXRIGT"

@@ -19,6 +19,7 @@ import pytest
 
 from estimator_core.params import HOME_POSE
 from server.loop_process import LoopCore, LoopProcess
+from server.planning import TrajectoryPlanner
 from server.telemetry import (
     CHANNEL_INDEX,
     TELEMETRY_CHANNELS,
@@ -274,71 +275,118 @@ def test_command_is_applied_at_a_sample_boundary(loop):
     r = client.ring.read(k - 2, k + 2)
     np.testing.assert_array_equal(r.column("controller_enabled"), [0, 0, 1, 1])
     np.testing.assert_array_equal(r.column("controller_mode_code"), [0, 0, 1, 1])
-    st = client.command("get_state")["result"]
+    st = client.command("get_state")["result"]["controller"]
     assert st["enabled"] is True and st["mode"] == "paper"
     assert client.stats()["controller_enabled"] is True
     off = client.command("set_controller", enabled=False)
     assert off["ok"] and off["k"] >= k
 
 
-def test_invalid_commands_return_errors_and_change_nothing(loop):
+@pytest.fixture(scope="module")
+def planner():
+    return TrajectoryPlanner()
+
+
+STATE_KEYS = ("mode", "trajectory", "queue", "commanded_pose", "tail_pose", "controller",
+              "gains", "fault")
+
+
+def test_invalid_commands_return_errors_and_change_nothing(loop, planner):
     _, client = loop
     before = client.command("get_state")["result"]
     rejected = client.stats()["commands_rejected"]
+    elsewhere = planner.plan({"type": "line", "start": [0.42, 0.80], "end": [0.45, 0.78],
+                              "duration": 0.3}, (0.42, 0.80))
     bad = [
-        ("set_gains", {"P": -1}, "P"),
-        ("set_gains", {"D": "fast"}, "D"),
-        ("set_gains", {"P": 10.0, "D": 500.0}, "D"),  # P valid, D not: P unchanged too
-        ("set_gains", {"Q": 1.0}, "TypeError"),
-        ("set_controller", {"enabled": "yes"}, "enabled"),
-        ("set_controller", {"enabled": True, "mode": "turbo"}, "mode"),
-        ("start_trajectory", {"trajectory": {"type": "circle"}}, "line"),
-        ("start_trajectory", {"trajectory": {"end": (0.5, 0.75)}}, "duration"),
-        ("start_trajectory", {"trajectory": {"end": (0.55, 0.70), "duration": 0.01}}, "limit"),
-        ("start_trajectory", {"trajectory": {"start": (0.3, 0.7), "end": (0.5, 0.75),
-                                             "duration": 1.0}}, "commanded pose"),
-        ("teleport", {}, "unknown command"),
+        ("set_gains", {"P": -1}, "invalid", "P"),
+        ("set_gains", {"D": "fast"}, "invalid", "D"),
+        ("set_gains", {"P": 10.0, "D": 500.0}, "invalid", "D"),  # P valid, D not: P unchanged
+        ("set_gains", {"Q": 1.0}, "invalid", "allowed"),
+        ("set_gains", {"velocity_error_hz": 9.0}, "invalid", "velocity_error_hz"),
+        ("set_controller", {"enabled": "yes"}, "invalid", "enabled"),
+        ("set_controller", {"enabled": True, "mode": "turbo"}, "invalid", "mode"),
+        ("start_trajectory", {"plan": {"type": "line"}}, "invalid", "PlannedMotion"),
+        ("start_trajectory", {"plan": elsewhere}, "conflict", "moved"),
+        ("stop", {"duration": -1.0}, "invalid", "duration"),
+        ("set_estimator", {"sigma_kappa": 0.0}, "invalid", "sigma_kappa"),
+        ("set_estimator", {"R": 1.0}, "invalid", "allowed"),
+        ("teleport", {}, "invalid", "unknown command"),
     ]
-    for name, kw, needle in bad:
+    for name, kw, kind, needle in bad:
         reply = client.command(name, **kw)
         assert reply["ok"] is False and reply["k"] is None, (name, kw, reply)
-        assert needle in reply["error"], (name, kw, reply["error"])
+        assert reply["kind"] == kind and needle in reply["error"], (name, kw, reply)
     after = client.command("get_state")["result"]
-    for key in ("P", "D", "K", "mode", "enabled", "trajectory_active", "commanded_pose",
-                "fault"):
+    for key in STATE_KEYS:
         assert after[key] == before[key], key
+    assert after["estimator"]["tuning"] == before["estimator"]["tuning"]
     # the statistics are published after each batch, so they may trail the replies by one
     wait_for(lambda: client.stats()["commands_rejected"] == rejected + len(bad),
              what="the rejected-command counter")
-    good = client.command("set_gains", P=10.0)
-    assert good["ok"] and good["result"] == {"P": 10.0, "D": before["D"], "K": before["K"]}
-    assert client.command("get_state")["result"]["P"] == 10.0
-    assert client.command("set_gains", P=before["P"])["ok"]
+    good = client.command("set_gains", P=10.0, velocity_error_hz=0.1)
+    assert good["ok"] and good["result"] == {**before["gains"], "P": 10.0,
+                                             "velocity_error_hz": 0.1}
+    assert client.command("get_gains")["result"]["P"] == 10.0
+    assert client.command("set_gains", **before["gains"])["result"] == before["gains"]
+    tuned = client.command("set_estimator", sigma_kappa=2e-3)
+    assert tuned["ok"] and tuned["result"]["sigma_kappa"] == 2e-3
+    assert client.command("set_estimator", **before["estimator"]["tuning"])["ok"]
 
 
-def test_trajectory_runs_refuses_a_second_start_and_goes_home(loop):
+def test_motions_queue_stop_and_home(loop, planner):
     _, client = loop
     end = (0.45, 0.78)
-    reply = client.command("start_trajectory",
-                           trajectory={"type": "line", "end": end, "duration": 0.3})
+    st = client.command("get_state")["result"]
+    assert st["mode"] == "idle" and st["tail_pose"] == list(HOME_POSE)
+    first = planner.plan({"type": "line", "end": list(end), "duration": 0.3}, st["tail_pose"])
+    reply = client.command("start_trajectory", plan=first)
     assert reply["ok"], reply
     res = reply["result"]
-    assert res["start"] == list(HOME_POSE) and res["end_k"] == reply["k"] + res["samples"]
-    busy = client.command("start_trajectory", trajectory={"end": HOME_POSE, "duration": 0.3})
-    assert busy["ok"] is False and "running" in busy["error"]
-    stop = client.command("stop")  # TODO in the loop: a running motion completes
-    assert stop["ok"] is False and "not implemented" in stop["error"]
-    wait_for(lambda: client.ring.write_count > res["end_k"], what="the end of the motion")
-    wait_for(lambda: client.stats()["trajectory_active"] is False, what="motion flag")
-    r = client.ring.read(reply["k"] - 1, res["end_k"])
-    np.testing.assert_allclose(r.rows[0, CI["ee_des_x"]:CI["ee_des_x"] + 2], HOME_POSE)
-    np.testing.assert_allclose(r.rows[-1, CI["ee_des_x"]:CI["ee_des_x"] + 2], end, atol=1e-12)
-    assert client.command("get_state")["result"]["commanded_pose"] == list(end)
-    home = client.command("home")
-    assert home["ok"] and home["result"]["end"] == list(HOME_POSE)
-    wait_for(lambda: client.ring.write_count > home["result"]["end_k"], what="home")
-    assert client.command("home")["result"] == {"already_home": True}
-    assert client.command("stop")["result"] == {"already_at_rest": True}
+    assert res["queued"] is False and res["start_k"] == reply["k"]
+    assert res["end_k"] == reply["k"] + first.n_samples
+    busy = client.command("start_trajectory", plan=first)
+    assert busy["ok"] is False and busy["kind"] == "conflict" and "running" in busy["error"]
+    # queued: a p2p from the line's end, committed at the exact sample the line ends
+    second = planner.plan({"type": "p2p", "waypoints": [list(end), [0.43, 0.76]],
+                           "duration": 0.3}, client.command("get_state")["result"]["tail_pose"])
+    q = client.command("start_trajectory", plan=second, queue=True)
+    assert q["ok"] and q["result"]["queued"] is True and q["result"]["start_k"] == res["end_k"]
+    wait_for(lambda: client.ring.write_count > q["result"]["end_k"], what="both motions")
+    wait_for(lambda: client.command("get_state")["result"]["mode"] == "idle", what="idle")
+    r = client.ring.read(reply["k"] - 1, q["result"]["end_k"])
+    des = r.rows[:, CI["ee_des_x"]:CI["ee_des_x"] + 2]
+    np.testing.assert_allclose(des[0], HOME_POSE)
+    np.testing.assert_allclose(des[res["end_k"] - reply["k"]], end, atol=1e-12)
+    np.testing.assert_allclose(des[-1], (0.43, 0.76), atol=1e-12)
+    assert np.abs(np.diff(des, axis=0)).max() < 1e-3  # no step anywhere
+    assert set(r.column("loop_mode_code")) <= {0.0, 1.0}
+    st = client.command("get_state")["result"]
+    assert st["commanded_pose"] == [0.43, 0.76] and st["trajectory"] is None
+    events, _ = client.events_since(0)
+    kinds = [e["type"] for e in events]
+    assert "trajectory_started" in kinds and "trajectory_finished" in kinds
+    started = [e for e in events if e["type"] == "trajectory_started"]
+    assert started[-1]["k"] == res["end_k"]
+    # a smooth stop in the middle of a motion: at rest on the path, no step
+    home = planner.plan_home(st["tail_pose"])
+    go = client.command("start_trajectory", plan=home)
+    assert go["ok"], go
+    wait_for(lambda: client.stats()["sample_index"] > go["k"] + 800, what="half the motion")
+    stop = client.command("stop", duration=0.3)
+    assert stop["ok"] and stop["result"]["stopping"] is True
+    wait_for(lambda: client.ring.write_count > stop["result"]["end_k"] + 40, what="the stop")
+    r = client.ring.read(go["k"], stop["result"]["end_k"] + 40)
+    des = r.rows[:, CI["ee_des_x"]:CI["ee_des_x"] + 2]
+    vel = np.diff(des, axis=0) / T
+    assert np.abs(np.diff(vel, axis=0)).max() / T < 50.0  # bounded acceleration: no jump
+    np.testing.assert_allclose(des[-40:], np.broadcast_to(des[-1], (40, 2)), atol=1e-12)
+    stopped_at = client.command("get_state")["result"]["commanded_pose"]
+    assert stopped_at != list(HOME_POSE) and stopped_at == list(des[-1])
+    back = client.command("start_trajectory", plan=planner.plan_home(stopped_at))
+    assert back["ok"]
+    wait_for(lambda: client.command("get_state")["result"]["mode"] == "idle", what="home")
+    assert planner.plan_home(client.command("get_state")["result"]["tail_pose"]) is None
+    assert client.command("stop")["result"]["stopping"] is False
 
 
 def test_stalled_reader_gets_a_gap_and_costs_the_loop_nothing(loop):
@@ -376,8 +424,9 @@ def test_loop_process_matches_an_offline_replay_and_stops_cleanly():
         log = []
         for name, kw in (("set_controller", {"enabled": True, "mode": "paper+damping"}),
                          ("set_gains", {"P": 15.0, "K": 8.0}),
-                         ("start_trajectory", {"trajectory": {"end": (0.47, 0.76),
-                                                              "duration": 0.3}})):
+                         ("start_trajectory", {"plan": TrajectoryPlanner().plan(
+                             {"type": "line", "end": [0.47, 0.76], "duration": 0.3},
+                             HOME_POSE)})):
             reply = client.command(name, **kw)
             assert reply["ok"], reply
             log.append((reply["k"], name, kw))
