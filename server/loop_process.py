@@ -279,8 +279,7 @@ class LoopCore:
         self.k += n
         if np.all(np.isfinite(emu.s_meas[-1])):
             self._last_s_meas[:] = emu.s_meas[-1]
-        if self.current is None:
-            self.commanded_pose = (float(p_des[-1, 0]), float(p_des[-1, 1]))
+        self.commanded_pose = (float(p_des[-1, 0]), float(p_des[-1, 1]))
         self._account(ctl.flags, est.ee, emu.ee)
         if self.writer is not None:
             self.writer.append(self._fill_rows(k0, n, emu, est, ctl, p_des))

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from estimator_core.kinematics import KinematicsError, inverse_kinematics
 from estimator_core.params import HOME_POSE, ParameterError
 from estimator_core.shaping import SHAPER_KINDS
 from estimator_core.trajectories import (
@@ -172,10 +173,16 @@ class TrajectoryPlanner:
         if traj.total_duration > MAX_MOTION_S:
             raise TrajectoryRejected(f"the {what} lasts {traj.total_duration:g} s; at most "
                                      f"{MAX_MOTION_S:g} s")
+        for name, point in (("start", traj.start_point), ("end", traj.end_point)):
+            try:  # the ends first: a clearer message than the first bad sample's
+                inverse_kinematics(self.rig, np.asarray(point, dtype=float))
+            except KinematicsError as err:
+                raise TrajectoryRejected(f"the {what}'s {name}: {err}") from err
         try:
             plan = plan_trajectory(self.config, self.basis, traj, shaper)
         except (TrajectoryError, ParameterError, ValueError) as err:
-            raise TrajectoryRejected(f"{what}: {err}") from err
+            msg = str(err)
+            raise TrajectoryRejected(msg if what == "trajectory" else f"{what}: {msg}") from err
         if plan.duration > MAX_MOTION_S:
             raise TrajectoryRejected(f"the shaped {what} lasts {plan.duration:g} s; at most "
                                      f"{MAX_MOTION_S:g} s")
