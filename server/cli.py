@@ -1,5 +1,5 @@
 """The ``flexrig`` command line: ``modes``, ``simulate``, ``stability-map``, ``compare-models``,
-``bench``.
+``bench``, ``serve``.
 
 Every subcommand validates all of its arguments before it runs anything (and before it creates a
 ``--record`` file); a bad argument prints one message to stderr and exits with code 2.  With
@@ -350,6 +350,31 @@ def build_parser() -> argparse.ArgumentParser:
                help="timed batches per measurement, integer >= 1 (default 500)")
     _add_json(p)
     p.set_defaults(func=_cmd_bench, _parser=p)
+
+    p = sub.add_parser("serve", help="live dashboard: the emulated rig in real time with REST "
+                                     "API, telemetry WebSocket and 3D view",
+                       description="Run the emulated rig, estimator and controller in real time "
+                                   "(resting at home, 0.40,0.80 m) behind a REST API (/api, "
+                                   "docs at /docs), the telemetry WebSocket and the dashboard "
+                                   "(/), and a 3D view. Flags override the environment "
+                                   "variables FLEXRIG_HOST, FLEXRIG_PORT, FLEXRIG_VISER_PORT, "
+                                   "FLEXRIG_SPEED, FLEXRIG_TOKEN. Stop with Ctrl-C.")
+    _add_value(p, "--host", default=None, metavar="HOST",
+               help="address both servers bind (default 127.0.0.1, local only); anything but "
+                    "localhost requires a token for changes")
+    _add_value(p, "--port", default=None, metavar="PORT",
+               help="HTTP port, 1..65535 (default 8000)")
+    _add_value(p, "--viser-port", default=None, metavar="PORT",
+               help="port of the 3D view (viser), 1..65535; 0 disables it (default 8080)")
+    _add_value(p, "--speed", default=None, metavar="F",
+               help="simulated seconds per wall second, in [0.01, 100] (default 1 = real time)")
+    _add_value(p, "--token", default=None, metavar="TOKEN",
+               help="token clients send as 'Authorization: Bearer TOKEN' to change anything "
+                    "(at least 8 characters); generated and printed when the host is not "
+                    "localhost and none is given")
+    _add_value(p, "--seed", default=None, metavar="S",
+               help="seed of the sensor noise generator, integer >= 0 (default 0)")
+    p.set_defaults(func=_cmd_serve, _parser=p)
     return parser
 
 
@@ -751,6 +776,14 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
     _emit(args, result, text)
     return 0
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from server.serve import serve
+
+    flags = {name: getattr(args, name)
+             for name in ("host", "port", "viser_port", "speed", "token", "seed")}
+    return serve(flags, fail=lambda message: _fail(args, message))
 
 
 # ----------------------------------------------------------------------------- entry point
