@@ -398,6 +398,9 @@ class LoopCore:
             raise TypeError(f"enabled must be true or false, got {enabled!r}")
         if mode is not None and mode not in CONTROLLER_MODES:
             raise ValueError(f"mode must be one of {list(CONTROLLER_MODES)}, got {mode!r}")
+        if enabled and (self.loop.mode if mode is None else mode) == "off":
+            raise ValueError(f"cannot switch the controller on in mode 'off'; give a mode: "
+                             f"{[m for m in CONTROLLER_MODES if m != 'off']}")
         if enabled and self.fault:
             raise CommandError("a fault is latched; clear it (clear_fault) before switching "
                                "the controller on")

@@ -305,6 +305,7 @@ def test_invalid_commands_return_errors_and_change_nothing(loop, planner):
         ("set_gains", {"velocity_error_hz": 9.0}, "invalid", "velocity_error_hz"),
         ("set_controller", {"enabled": "yes"}, "invalid", "enabled"),
         ("set_controller", {"enabled": True, "mode": "turbo"}, "invalid", "mode"),
+        ("set_controller", {"enabled": True, "mode": "off"}, "invalid", "give a mode"),
         ("start_trajectory", {"plan": {"type": "line"}}, "invalid", "PlannedMotion"),
         ("start_trajectory", {"plan": elsewhere}, "conflict", "moved"),
         ("stop", {"duration": -1.0}, "invalid", "duration"),

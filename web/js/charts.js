@@ -1,0 +1,784 @@
+// The live charts (uPlot). The Dashboard owns the sample ring, the preallocated draw buffers
+// and the charts; render() is called once per animation frame by main.js.
+//
+// Data flow: frames -> SampleRing (all samples of the longest window) -> on new data, the newest
+// window is copied (every s-th sample, s a power of two aligned to the absolute ring index, so
+// the picked samples do not shimmer as the window slides) into fixed draw buffers -> uPlot.
+// Pausing stops the copy: the charts keep drawing the frozen draw buffers (zoom works on them)
+// while the ring keeps buffering.
+
+import uPlot from "../node_modules/uplot/dist/uPlot.esm.js";
+import { SampleRing, lowerBound } from "./ring.js";
+
+export const MAX_DRAW_POINTS = 4096; // per series and chart
+export const MAX_WINDOW_S = 60;
+const WINDOW_MARGIN_S = 0.5; // extra history copied so the smooth clock never shows a ragged edge
+const MAX_RING_SAMPLES = 125000; // per channel; caps memory at ~2 MB per channel
+export const NIS_BOUNDS = [0.00098, 5.02]; // 95 % of chi^2(1): one scalar (1-gauge) innovation
+const NIS_FLOOR = 1e-6;
+const XY_POINTS = 2048; // points per x-y path
+const XY_CHANNELS = ["ee_des_x", "ee_des_y", "ee_est_x", "ee_est_y", "ee_true_x", "ee_true_y"]; // log axis: NIS values at or below it are drawn at it
+
+// Channels the charts use: the WebSocket's field names (server/ws.py WS_CHANNELS) plus three
+// derived here: err_est = |est - des| (estimated tracking error), err_true = err_des_true
+// (|true - des|), nis_fmean = the per-frame mean NIS.
+const PLOTTED = [
+  "ee_des_x", "ee_des_y", "ee_est_x", "ee_est_y", "ee_true_x", "ee_true_y",
+  "err_est", "err_true", "err_est_true",
+  "kappa_meas_1", "kappa_meas_2", "kappa_meas_3",
+  "kappa_est_1", "kappa_est_2", "kappa_est_3",
+  "kappa_true_1", "kappa_true_2", "kappa_true_3",
+  "s1_meas", "s2_meas", "s1_est", "s2_est", "s1_corr", "s2_corr",
+  "controller_enabled", "controller_mode_code", "loop_mode_code", "nis", "nis_fmean",
+];
+export const STORED_CHANNELS = ["t", ...PLOTTED];
+// channels decimated by first/last value rather than min/max (codes)
+const STATE_CHANNELS = new Set(["controller_enabled", "controller_mode_code", "loop_mode_code"]);
+
+const C = {
+  des: "#6b7280", est: "#2563eb", tru: "#ea580c",
+  g1: "#2563eb", g2: "#059669", g3: "#9333ea",
+  s1: "#0f766e", s2: "#b45309",
+  grid: "rgba(0,0,0,0.07)", axis: "#4b5563",
+};
+// shading of the tracking-error chart by controller mode code (CONTROLLER_MODES order)
+const MODE_SHADE = ["rgba(107,114,128,0.10)", "rgba(37,99,235,0.12)", "rgba(5,150,105,0.13)", "rgba(147,51,234,0.12)"];
+const FAULT_SHADE = "rgba(220,38,38,0.16)";
+
+const fmt = (digits, mult = 1) => (u, v) => (v == null || !Number.isFinite(v) ? "–" : (v * mult).toFixed(digits));
+const ticks = (mult, digits) => (u, splits) => splits.map((v) => (v == null ? "" : trimNum(v * mult, digits)));
+
+function trimNum(v, digits) {
+  const s = v.toFixed(digits);
+  return s.includes(".") ? s.replace(/\.?0+$/, "") : s;
+}
+
+// auto y range that survives all-NaN data and flat lines
+function yRange(minSpan, { zero = false } = {}) {
+  return (u, min, max) => {
+    if (min == null || max == null || !Number.isFinite(min) || !Number.isFinite(max)) return zero ? [0, minSpan] : [-minSpan / 2, minSpan / 2];
+    if (zero) min = Math.min(0, min);
+    const span = Math.max(max - min, minSpan);
+    const mid = (max + min) / 2;
+    let lo = max - min < minSpan ? mid - span / 2 : min - 0.06 * span;
+    let hi = max - min < minSpan ? mid + span / 2 : max + 0.06 * span;
+    if (zero) lo = Math.max(lo, 0) === 0 && min >= 0 ? 0 : lo;
+    return [lo, hi];
+  };
+}
+
+const passRange = (u, min, max) => (min == null || max == null ? [0, 1] : [min, max]);
+
+function axis(opts = {}) {
+  return {
+    stroke: C.axis,
+    grid: { stroke: C.grid, width: 1 },
+    ticks: { stroke: C.grid, width: 1, size: 4 },
+    font: "11px system-ui, sans-serif",
+    labelFont: "11px system-ui, sans-serif",
+    size: 44,
+    gap: 3,
+    ...opts,
+  };
+}
+
+// ------------------------------------------------------------------------------- chart specs
+
+/** Time-chart definitions: series read draw buffers by channel name. */
+function timeSpecs() {
+  // width 1 everywhere: hairlines are several times cheaper to rasterise than wider strokes
+  // (software canvas), which is what keeps 5 charts at the display rate
+  const line = (label, ch, stroke, extra = {}) => ({ label, ch, stroke, width: 1, ...extra });
+  const gauges = [];
+  for (let g = 1; g <= 3; g++) {
+    const col = C[`g${g}`];
+    gauges.push(line(`meas ${g}`, `kappa_meas_${g}`, col + "55"));
+    gauges.push(line(`est ${g}`, `kappa_est_${g}`, col));
+    gauges.push(line(`true ${g}`, `kappa_true_${g}`, col, { dash: [4, 3] }));
+  }
+  return [
+    {
+      id: "chart-error",
+      series: [
+        line("|est − des|", "err_est", C.est, { value: fmt(3, 1000) }),
+        line("|true − des|", "err_true", C.tru, { value: fmt(3, 1000) }),
+        line("|est − true| (estimation error)", "err_est_true", "#6b7280", { value: fmt(3, 1000), dash: [3, 3] }),
+      ],
+      scales: { y: { range: yRange(1e-4, { zero: true }) } },
+      axes: [axis({ label: "mm", labelSize: 12, values: ticks(1000, 3) })],
+      shadeController: true,
+    },
+    {
+      id: "chart-curvature",
+      series: gauges.map((s) => ({ ...s, value: fmt(4) })),
+      scales: { y: { range: yRange(1e-3) } },
+      axes: [axis({ label: "κ  1/m", labelSize: 12, values: ticks(1, 4) })],
+    },
+    {
+      id: "chart-drives",
+      series: [
+        line("s1 meas", "s1_meas", C.s1, { value: fmt(4) }),
+        line("s2 meas", "s2_meas", C.s2, { value: fmt(4) }),
+        line("s1 est", "s1_est", C.s1, { value: fmt(4), dash: [4, 3], show: false }),
+        line("s2 est", "s2_est", C.s2, { value: fmt(4), dash: [4, 3], show: false }),
+        line("s1 corr", "s1_corr", C.s1, { value: fmt(3, 1000), scale: "corr", dash: [2, 2] }),
+        line("s2 corr", "s2_corr", C.s2, { value: fmt(3, 1000), scale: "corr", dash: [2, 2] }),
+      ],
+      scales: { y: { range: yRange(1e-3) }, corr: { range: yRange(2e-5) } },
+      axes: [
+        axis({ label: "position  m", labelSize: 12, values: ticks(1, 3) }),
+        axis({ scale: "corr", side: 1, grid: { show: false }, label: "correction  mm", labelSize: 12, values: ticks(1000, 3) }),
+      ],
+    },
+    {
+      id: "chart-nis",
+      series: [
+        line("NIS", "nis", "rgba(37,99,235,0.3)", { value: fmt(4) }),
+        line("NIS frame mean", "nis_fmean", "#1e3a8a", { value: fmt(4) }),
+      ],
+      scales: {
+        y: {
+          distr: 3,
+          log: 10,
+          // uPlot draws values <= 0 (and NaN, which fails "> 0") at a tenth of the axis
+          // minimum; NaN (no gauge accepted in that frame) must leave a hole, not a spike
+          clamp: (u, val, min) => (Number.isNaN(val) ? NaN : min / 10),
+          range: (u, min, max) => {
+            let lo = Math.min(1e-4, min ?? 1e-4), hi = Math.max(20, max ?? 20);
+            lo = 10 ** Math.floor(Math.log10(Math.max(lo, NIS_FLOOR)));
+            hi = 10 ** Math.ceil(Math.log10(hi));
+            return [lo, hi];
+          },
+        },
+      },
+      axes: [axis({ label: "NIS", labelSize: 12, values: (u, s) => s.map((v) => (v == null ? "" : logTick(v))) })],
+      nisBounds: true,
+    },
+  ];
+}
+
+function logTick(v) {
+  const e = Math.round(Math.log10(v));
+  if (Math.abs(Math.log10(v) - e) > 1e-6) return "";
+  return e >= 0 && e <= 2 ? String(10 ** e) : `1e${e}`;
+}
+
+// ----------------------------------------------------------------------------------- Dashboard
+
+export class Dashboard {
+  /**
+   * @param {object} els {xy, error, curvature, drives, nis} chart containers (".chart-body")
+   * @param {object} hooks {onUserZoom()} called when a drag-zoom asks to freeze the view
+   */
+  constructor(els, hooks = {}) {
+    this.els = els;
+    this.hooks = hooks;
+    this.ring = null;
+    this.rate = null; // samples per second in the ring
+    this.windowS = 10;
+    this.paused = false;
+    this.dirty = false; // new samples since the last copy into the draw buffers
+    this.forceDraw = true;
+    this.lastT = NaN;
+    this.lastArrive = 0;
+    this.simRate = 1; // sim seconds per wall second, smoothed
+    this.frameGap = 50; // ms between data frames, smoothed
+    this.tp = NaN; // the smooth display clock (sim time at the right edge)
+    this.prevNow = 0;
+    this.drawN = 0;
+    this.buf = Object.create(null);
+    for (const ch of STORED_CHANNELS) this.buf[ch] = new Float64Array(MAX_DRAW_POINTS);
+    this.nisIn = new Float64Array(MAX_DRAW_POINTS >> 1); // per bucket: NIS samples inside the bounds
+    this.nisCnt = new Float64Array(MAX_DRAW_POINTS >> 1); // per bucket: finite NIS samples
+    this.dec = null; // what the draw buffers hold (see copyWindow)
+    this.stats = { nisInside: NaN, nisCount: 0, stride: 1, points: 0 };
+    this.charts = [];
+    this.timeCharts = [];
+    this.build();
+  }
+
+  // -- data in ---------------------------------------------------------------------------------
+
+  /** Allocate the ring for a sample rate (idempotent for the same rate). */
+  ensureRing(rate) {
+    if (this.ring && this.rate && Math.abs(rate - this.rate) / this.rate < 0.01) return;
+    this.rate = rate;
+    const cap = Math.min(MAX_RING_SAMPLES, Math.ceil(rate * (MAX_WINDOW_S + 2 * WINDOW_MARGIN_S)) + 64);
+    this.ring = new SampleRing(STORED_CHANNELS, cap);
+    this.tp = NaN;
+  }
+
+  /** Longest window the ring can hold at the current rate. */
+  get maxWindowS() {
+    return this.ring ? Math.min(MAX_WINDOW_S, this.ring.cap / this.rate - 2 * WINDOW_MARGIN_S) : MAX_WINDOW_S;
+  }
+
+  /** Append one parsed data frame; returns the number of samples stored. */
+  ingest(frame) {
+    const cols = frame.columns;
+    const n = frame.n;
+    const t = cols.t;
+    if (!n || !t) return 0;
+    if (!this.ring) {
+      let rate = frame.rate;
+      if (!rate && n > 1 && t[n - 1] > t[0]) rate = (n - 1) / (t[n - 1] - t[0]);
+      if (!rate) return 0; // wait for a frame that tells the rate
+      this.ensureRing(rate);
+    }
+    // the loop restarted (time went backwards): start over
+    if (Number.isFinite(this.lastT) && t[0] < this.lastT - 1e-9) {
+      this.ring.clear();
+      this.tp = NaN;
+    }
+    this.derive(cols, n);
+    // per-frame mean NIS (finite values only)
+    let s = 0, m = 0;
+    const nis = cols.nis;
+    if (nis) for (let i = 0; i < n; i++) { const v = nis[i]; if (v === v) { s += v; m++; } }
+    this.ring.push(cols, n, { nis_fmean: m ? s / m : NaN });
+
+    const now = performance.now();
+    const tNew = t[n - 1];
+    if (this.lastArrive && Number.isFinite(this.lastT)) {
+      const dw = now - this.lastArrive;
+      if (dw > 1 && dw < 2000) {
+        this.frameGap += 0.1 * (dw - this.frameGap);
+        const r = (tNew - this.lastT) / (dw / 1000);
+        if (Number.isFinite(r) && r >= 0) this.simRate += 0.1 * (Math.min(r, 20) - this.simRate);
+      }
+    }
+    this.lastT = tNew;
+    this.lastArrive = now;
+    this.dirty = true;
+    return n;
+  }
+
+  /** Columns the charts need that the stream does not carry under that name. */
+  derive(cols, n) {
+    if (!cols.err_true && cols.err_des_true) cols.err_true = cols.err_des_true;
+    if (!cols.err_est && cols.ee_est_x && cols.ee_des_x) {
+      if (!this.scratch || this.scratch.length < n) this.scratch = new Float64Array(Math.max(4096, n));
+      const e = this.scratch;
+      const ex = cols.ee_est_x, ey = cols.ee_est_y, dx = cols.ee_des_x, dy = cols.ee_des_y;
+      for (let i = 0; i < n; i++) e[i] = Math.hypot(ex[i] - dx[i], ey[i] - dy[i]);
+      cols.err_est = e;
+    }
+  }
+
+  setWindow(seconds) {
+    this.windowS = Math.max(0.5, Math.min(seconds, this.maxWindowS));
+    this.dirty = true;
+    this.forceDraw = true;
+  }
+
+  setPaused(p) {
+    if (this.paused === p) return;
+    this.paused = p;
+    if (!p) {
+      this.dirty = true;
+      this.forceDraw = true;
+    }
+  }
+
+  // -- rendering -------------------------------------------------------------------------------
+
+  /** Advance the display clock; returns true when something was drawn. */
+  render(now) {
+    const dtw = this.prevNow ? Math.min(100, now - this.prevNow) : 0;
+    this.prevNow = now;
+    if (this.paused || !this.ring || this.ring.size === 0) return false;
+
+    // smooth clock: runs at the measured sim rate, trails the newest sample by ~1.5 frame
+    // intervals, never passes it; snaps when far off (start, reconnect, window change)
+    const lag = Math.min(0.3, (1.5 * this.frameGap) / 1000) * this.simRate;
+    const target = this.lastT - lag;
+    if (!Number.isFinite(this.tp) || Math.abs(this.tp - target) > 0.5 + lag) this.tp = target;
+    else this.tp += this.simRate * (dtw / 1000) + 0.05 * (target - this.tp);
+    if (this.tp > this.lastT) this.tp = this.lastT;
+    const moved = this.tp !== this.drawnTp;
+    if (!moved && !this.dirty && !this.forceDraw) return false;
+
+    if (this.dirty) this.copyWindow();
+    const xMin = this.tp - this.windowS, xMax = this.tp;
+    for (const u of this.timeCharts) {
+      u.batch(() => {
+        if (this.dirty || this.forceDraw) u.setData(u._flexData(this.drawN), false);
+        u.setScale("x", { min: xMin, max: xMax });
+      });
+    }
+    if (this.dirty || this.forceDraw) this.drawXY(xMin, xMax);
+    this.dirty = false;
+    this.forceDraw = false;
+    this.drawnTp = this.tp;
+    return true;
+  }
+
+  /**
+   * Copy the newest window (plus margin) from the ring into the draw buffers. Up to about two
+   * samples per pixel the samples are copied as they are; beyond, each bucket of s samples (s a
+   * power of two; bucket b holds the absolute ring indices [b*s, (b+1)*s)) becomes two points,
+   * its min and its max in their time order, so spikes and the noise envelope survive (state
+   * channels keep the bucket's first and last value). Buckets are aligned to the absolute
+   * index, so they do not shimmer as the window slides, and a full bucket never changes: the
+   * next copy shifts the computed ones and only computes the new ones (cost per frame ~ the
+   * new samples, not the window).
+   */
+  copyWindow() {
+    const ring = this.ring;
+    const size = ring.size;
+    const tv = ring.view("t", size);
+    const i0 = lowerBound(tv, this.lastT - this.windowS - WINDOW_MARGIN_S - 0.1);
+    const n = size - i0;
+    const maxBuckets = Math.min(MAX_DRAW_POINTS >> 1, Math.max(256, this.plotWidth()));
+    let stride = 1;
+    while (n / stride > (stride === 1 ? 2 * maxBuckets : maxBuckets)) stride *= 2;
+    const tWin = this.lastT - this.windowS;
+    if (stride === 1) {
+      for (const ch of STORED_CHANNELS) {
+        const src = ring.view(ch, size);
+        const dst = this.buf[ch];
+        for (let i = i0, j = 0; i < size; i++, j++) dst[j] = src[i];
+      }
+      this.finishCopy(n, 1);
+      const nis = ring.view("nis", size);
+      let inside = 0, cnt = 0;
+      for (let i = lowerBound(tv, tWin); i < size; i++) {
+        const v = nis[i];
+        if (v === v) {
+          cnt++;
+          if (v >= NIS_BOUNDS[0] && v <= NIS_BOUNDS[1]) inside++;
+        }
+      }
+      this.setNisInside(inside, cnt);
+      this.dec = null;
+      return;
+    }
+    const abs0 = ring.count - size; // absolute index of view element 0
+    const absEnd = ring.count;
+    const lastB = Math.floor((absEnd - 1) / stride);
+    let firstB = Math.floor((abs0 + i0) / stride);
+    if (lastB - firstB + 1 > MAX_DRAW_POINTS >> 1) firstB = lastB - (MAX_DRAW_POINTS >> 1) + 1;
+    const nb = lastB - firstB + 1;
+    const full = (b, lo, hi) => b * stride >= lo && (b + 1) * stride <= hi;
+    // buckets [q0, q1) can be taken over from the previous copy
+    let q0 = 0, q1 = 0;
+    const prev = this.dec;
+    if (prev && prev.stride === stride && prev.ring === ring && prev.epoch === ring.epoch && firstB >= prev.firstB) {
+      const off = firstB - prev.firstB;
+      const keep = Math.max(0, prev.nb - off);
+      if (keep > 0) {
+        for (const ch of STORED_CHANNELS) this.buf[ch].copyWithin(0, 2 * off, 2 * prev.nb);
+        this.nisIn.copyWithin(0, off, prev.nb);
+        this.nisCnt.copyWithin(0, off, prev.nb);
+        q0 = 0;
+        while (q0 < keep && !(full(firstB + q0, abs0, absEnd) && full(firstB + q0, prev.abs0, prev.absEnd))) q0++;
+        q1 = q0;
+        while (q1 < keep && full(firstB + q1, abs0, absEnd) && full(firstB + q1, prev.abs0, prev.absEnd)) q1++;
+      }
+    }
+    // view index range [a, e) of bucket q
+    const range = (q) => {
+      const b = firstB + q;
+      return [Math.max(b * stride, abs0) - abs0, Math.min((b + 1) * stride, absEnd) - abs0];
+    };
+    const todo = [];
+    for (let q = 0; q < nb; q++) if (q < q0 || q >= q1) todo.push(q);
+    const tb = this.buf.t;
+    for (const q of todo) {
+      const [a, e] = range(q);
+      tb[2 * q] = tv[a];
+      tb[2 * q + 1] = tv[(a + e - 1) >> 1];
+    }
+    for (const ch of STORED_CHANNELS) {
+      if (ch === "t") continue;
+      const src = ring.view(ch, size);
+      const dst = this.buf[ch];
+      const state = STATE_CHANNELS.has(ch);
+      for (const q of todo) {
+        const [a, e] = range(q);
+        if (state) {
+          dst[2 * q] = src[a];
+          dst[2 * q + 1] = src[e - 1];
+          continue;
+        }
+        let lo = Infinity, hi = -Infinity, ilo = -1, ihi = -1;
+        for (let i = a; i < e; i++) {
+          const v = src[i];
+          if (v < lo) { lo = v; ilo = i; }
+          if (v > hi) { hi = v; ihi = i; }
+        }
+        if (ilo < 0) {
+          dst[2 * q] = dst[2 * q + 1] = NaN;
+        } else if (ilo <= ihi) {
+          dst[2 * q] = lo;
+          dst[2 * q + 1] = hi;
+        } else {
+          dst[2 * q] = hi;
+          dst[2 * q + 1] = lo;
+        }
+      }
+    }
+    // NIS inside the chi^2(1) bounds, per bucket
+    const nis = ring.view("nis", size);
+    for (const q of todo) {
+      const [a, e] = range(q);
+      let inside = 0, cnt = 0;
+      for (let i = a; i < e; i++) {
+        const v = nis[i];
+        if (v === v) {
+          cnt++;
+          if (v >= NIS_BOUNDS[0] && v <= NIS_BOUNDS[1]) inside++;
+        }
+      }
+      this.nisIn[q] = inside;
+      this.nisCnt[q] = cnt;
+    }
+    let inside = 0, cnt = 0;
+    for (let q = 0; q < nb; q++) {
+      if (tb[2 * q] < tWin) continue; // buckets inside the window
+      inside += this.nisIn[q];
+      cnt += this.nisCnt[q];
+    }
+    this.setNisInside(inside, cnt);
+    this.dec = { stride, ring, epoch: ring.epoch, firstB, nb, abs0, absEnd };
+    this.stats.recomputed = todo.length;
+    this.finishCopy(2 * nb, stride);
+  }
+
+  finishCopy(m, stride) {
+    // log axis: clamp non-positive NIS
+    for (const ch of ["nis", "nis_fmean"]) {
+      const b = this.buf[ch];
+      for (let j = 0; j < m; j++) if (b[j] < NIS_FLOOR) b[j] = NIS_FLOOR;
+    }
+    this.drawN = m;
+    this.stats.stride = stride;
+    this.stats.points = m;
+  }
+
+  setNisInside(inside, cnt) {
+    this.stats.nisInside = cnt ? inside / cnt : NaN;
+    this.stats.nisCount = cnt;
+  }
+
+  /** Widest plot area of the time charts in CSS pixels. */
+  plotWidth() {
+    let w = 0;
+    for (const u of this.timeCharts) w = Math.max(w, u.bbox.width / uPlot.pxRatio);
+    return Math.ceil(w);
+  }
+
+  /** The x-y path of the window: every s-th sample (pairs kept together, aligned stride). */
+  drawXY(xMin, xMax) {
+    const u = this.xy;
+    const ring = this.ring;
+    const size = ring.size;
+    const tv = ring.view("t", size);
+    const i0 = lowerBound(tv, xMax - this.windowS);
+    const n = size - i0;
+    let stride = 1;
+    while (n / stride > XY_POINTS) stride *= 2;
+    const abs0 = ring.count - size;
+    const first = i0 + ((stride - ((abs0 + i0) % stride)) % stride);
+    const xyb = this.xyBuf || (this.xyBuf = Object.fromEntries(XY_CHANNELS.map((c) => [c, new Float64Array(XY_POINTS + 1)])));
+    let m = 0;
+    for (const ch of XY_CHANNELS) {
+      const src = ring.view(ch, size);
+      const dst = xyb[ch];
+      let j = 0;
+      for (let i = first; i < size; i += stride) dst[j++] = src[i];
+      if (j === 0 || (size - 1 - first) % stride !== 0) dst[j++] = src[size - 1]; // the newest point ends the path
+      m = j;
+    }
+    const sl = (ch) => xyb[ch].subarray(0, m);
+    const data = [null, [sl("ee_des_x"), sl("ee_des_y")], [sl("ee_est_x"), sl("ee_est_y")], [sl("ee_true_x"), sl("ee_true_y")]];
+    this.xyData = data;
+    u.batch(() => {
+      u.setData(data, false);
+      this.fitXY();
+    });
+  }
+
+  /** Equal-aspect x/y ranges around the path (at least 4 cm across). */
+  fitXY() {
+    const u = this.xy;
+    const data = this.xyData;
+    if (!data) return;
+    let x0 = Infinity, x1 = -Infinity, y0 = Infinity, y1 = -Infinity;
+    for (let s = 1; s < data.length; s++) {
+      if (!u.series[s].show) continue;
+      const [xs, ys] = data[s];
+      for (let i = 0; i < xs.length; i++) {
+        const x = xs[i], y = ys[i];
+        if (x === x && y === y) {
+          if (x < x0) x0 = x; if (x > x1) x1 = x;
+          if (y < y0) y0 = y; if (y > y1) y1 = y;
+        }
+      }
+    }
+    if (!(x1 >= x0)) { x0 = 0.35; x1 = 0.45; y0 = 0.75; y1 = 0.85; }
+    const minSpan = 0.04;
+    let cx = (x0 + x1) / 2, cy = (y0 + y1) / 2;
+    let sx = Math.max(minSpan, (x1 - x0) * 1.15), sy = Math.max(minSpan, (y1 - y0) * 1.15);
+    const w = u.bbox.width || 1, h = u.bbox.height || 1;
+    // metres per pixel equal on both axes
+    if (sx / w > sy / h) sy = (sx * h) / w;
+    else sx = (sy * w) / h;
+    u.setScale("x", { min: cx - sx / 2, max: cx + sx / 2 });
+    u.setScale("y", { min: cy - sy / 2, max: cy + sy / 2 });
+  }
+
+  /** Back to the full (frozen or live) view of every chart. */
+  resetZoom() {
+    if (this.paused) {
+      const xMax = this.drawnTp, xMin = xMax - this.windowS;
+      for (const u of this.timeCharts) u.setScale("x", { min: xMin, max: xMax });
+      this.fitXY();
+    } else {
+      this.forceDraw = true;
+    }
+  }
+
+  // -- construction ----------------------------------------------------------------------------
+
+  build() {
+    const specs = timeSpecs();
+    const keys = { "chart-error": "error", "chart-curvature": "curvature", "chart-drives": "drives", "chart-nis": "nis" };
+    for (const spec of specs) {
+      const u = this.makeTimeChart(spec, this.els[keys[spec.id]]);
+      this.timeCharts.push(u);
+      this.charts.push(u);
+    }
+    this.xy = this.makeXYChart(this.els.xy);
+    this.charts.push(this.xy);
+    this.observeSizes();
+  }
+
+  cursorOpts(u0Ref, { xy = false } = {}) {
+    return {
+      drag: { x: true, y: xy, setScale: false },
+      points: { show: !xy, size: 5 },
+      bind: {
+        dblclick: () => () => {
+          this.resetZoom();
+          return null;
+        },
+      },
+      ...(xy ? {} : { sync: { key: "flexrig-t", setSeries: false } }),
+    };
+  }
+
+  makeTimeChart(spec, el) {
+    const buf = this.buf;
+    const names = spec.series.map((s) => s.ch);
+    const self = this;
+    const series = [
+      { label: "t", value: fmt(3) },
+      ...spec.series.map((s) => ({
+        label: s.label,
+        stroke: s.stroke,
+        width: s.width,
+        dash: s.dash,
+        scale: s.scale || "y",
+        show: s.show !== false,
+        value: s.value,
+        points: { show: false },
+        spanGaps: true,
+      })),
+    ];
+    const hooks = {
+      setSelect: [(u) => this.onTimeSelect(u)],
+      drawClear: [],
+      draw: [],
+    };
+    if (spec.shadeController) hooks.drawClear.push((u) => shadeController(u, buf, self.drawN));
+    if (spec.nisBounds) hooks.draw.push((u) => drawNisBounds(u));
+    const opts = {
+      class: "tchart",
+      width: 400,
+      height: 200,
+      pxAlign: 0,
+      series,
+      scales: { x: { time: false, auto: false, range: passRange }, ...spec.scales },
+      axes: [axis({ values: ticks(1, 2), size: 26 }), ...spec.axes],
+      legend: { show: true, live: true },
+      cursor: this.cursorOpts(),
+      hooks,
+    };
+    const u = new uPlot(opts, [new Float64Array(0), ...names.map(() => new Float64Array(0))], el);
+    u._flexData = (n) => [buf.t.subarray(0, n), ...names.map((ch) => buf[ch].subarray(0, n))];
+    return u;
+  }
+
+  makeXYChart(el) {
+    const path = xyPath;
+    const mk = (label, stroke, width, dash) => ({
+      label,
+      stroke,
+      width,
+      dash,
+      facets: [{ scale: "x", auto: false }, { scale: "y", auto: false }],
+      paths: path,
+      points: { show: false },
+    });
+    const opts = {
+      mode: 2,
+      width: 400,
+      height: 300,
+      pxAlign: 0,
+      series: [{}, mk("desired", C.des, 1, [5, 4]), mk("estimated", C.est, 1), mk("true", C.tru, 1)],
+      scales: { x: { time: false, auto: false, range: passRange }, y: { auto: false, range: passRange } },
+      axes: [axis({ values: ticks(1, 3), size: 26, label: "x  m", labelSize: 12 }), axis({ values: ticks(1, 3), label: "y  m", labelSize: 12, size: 48 })],
+      legend: { show: true, live: false },
+      cursor: this.cursorOpts(null, { xy: true }),
+      hooks: {
+        setSelect: [(u) => this.onXYSelect(u)],
+        draw: [(u) => drawXYHeads(u)],
+      },
+    };
+    const empty = new Float64Array(0);
+    return new uPlot(opts, [null, [empty, empty], [empty, empty], [empty, empty]], el);
+  }
+
+  onTimeSelect(u) {
+    const sel = u.select;
+    if (sel.width < 4) return;
+    const min = u.posToVal(sel.left, "x");
+    const max = u.posToVal(sel.left + sel.width, "x");
+    u.setSelect({ left: 0, top: 0, width: 0, height: 0 }, false);
+    if (!this.paused && this.hooks.onUserZoom) this.hooks.onUserZoom(); // zooming freezes the view
+    for (const c of this.timeCharts) c.setScale("x", { min, max });
+  }
+
+  onXYSelect(u) {
+    const sel = u.select;
+    if (sel.width < 4 || sel.height < 4) return;
+    const x0 = u.posToVal(sel.left, "x"), x1 = u.posToVal(sel.left + sel.width, "x");
+    const y1 = u.posToVal(sel.top, "y"), y0 = u.posToVal(sel.top + sel.height, "y");
+    u.setSelect({ left: 0, top: 0, width: 0, height: 0 }, false);
+    if (!this.paused && this.hooks.onUserZoom) this.hooks.onUserZoom();
+    u.batch(() => {
+      u.setScale("x", { min: x0, max: x1 });
+      u.setScale("y", { min: y0, max: y1 });
+    });
+  }
+
+  observeSizes() {
+    const ro = new ResizeObserver(() => this.resize());
+    for (const u of this.charts) ro.observe(u.root.parentElement);
+    this.resize();
+  }
+
+  resize() {
+    for (const u of this.charts) {
+      const host = u.root.parentElement;
+      const legend = u.root.querySelector(".u-legend");
+      const lh = legend ? legend.offsetHeight : 0;
+      const w = Math.max(120, Math.floor(host.clientWidth));
+      const h = Math.max(80, Math.floor(host.clientHeight - lh - 2));
+      if (u.width !== w || u.height !== h) u.setSize({ width: w, height: h });
+    }
+    this.fitXY();
+    this.forceDraw = true;
+  }
+}
+
+// ---------------------------------------------------------------------------- drawing helpers
+
+/** Mode-2 path: the points in order, broken at non-finite coordinates. */
+function xyPath(u, sidx) {
+  const [xs, ys] = u.data[sidx];
+  const p = new Path2D();
+  let pen = false;
+  for (let i = 0; i < xs.length; i++) {
+    const x = xs[i], y = ys[i];
+    if (!(x === x && y === y) || x == null || y == null) {
+      pen = false;
+      continue;
+    }
+    const px = u.valToPos(x, "x", true), py = u.valToPos(y, "y", true);
+    if (pen) p.lineTo(px, py);
+    else p.moveTo(px, py);
+    pen = true;
+  }
+  return { stroke: p, fill: null, clip: null, band: null, gaps: null, flags: 0 };
+}
+
+/** A dot at the newest point of each x-y series. */
+function drawXYHeads(u) {
+  const ctx = u.ctx;
+  ctx.save();
+  for (let s = 1; s < u.series.length; s++) {
+    if (!u.series[s].show) continue;
+    const [xs, ys] = u.data[s];
+    for (let i = xs.length - 1; i >= 0; i--) {
+      if (xs[i] === xs[i] && ys[i] === ys[i]) {
+        ctx.beginPath();
+        ctx.fillStyle = u.series[s]._stroke || "#000";
+        ctx.arc(u.valToPos(xs[i], "x", true), u.valToPos(ys[i], "y", true), 3.5 * uPlot.pxRatio, 0, 2 * Math.PI);
+        ctx.fill();
+        break;
+      }
+    }
+  }
+  ctx.restore();
+}
+
+/** Shade the intervals where the controller was on (colour by mode) or the loop faulted. */
+function shadeController(u, buf, n) {
+  const xs = u.data[0];
+  n = Math.min(n, xs.length);
+  if (n < 2) return;
+  const en = buf.controller_enabled, mode = buf.controller_mode_code, loop = buf.loop_mode_code;
+  const { top, height } = u.bbox;
+  const ctx = u.ctx;
+  ctx.save();
+  ctx.beginPath();
+  ctx.rect(u.bbox.left, top, u.bbox.width, height);
+  ctx.clip();
+  const keyAt = (i) => (loop[i] === 2 ? -2 : en[i] > 0.5 ? mode[i] | 0 : -1);
+  let i0 = 0, key = keyAt(0);
+  const flush = (iEnd) => {
+    if (key === -1) return;
+    const xa = u.valToPos(xs[i0], "x", true), xb = u.valToPos(xs[Math.min(iEnd, n - 1)], "x", true);
+    ctx.fillStyle = key === -2 ? FAULT_SHADE : MODE_SHADE[key] || MODE_SHADE[1];
+    ctx.fillRect(xa, top, Math.max(1, xb - xa), height);
+  };
+  for (let i = 1; i < n; i++) {
+    const k = keyAt(i);
+    if (k !== key) {
+      flush(i);
+      i0 = i;
+      key = k;
+    }
+  }
+  flush(n - 1);
+  ctx.restore();
+}
+
+function drawNisBounds(u) {
+  const ctx = u.ctx;
+  const { left, width } = u.bbox;
+  ctx.save();
+  ctx.strokeStyle = "#dc2626";
+  ctx.fillStyle = "#dc2626";
+  ctx.lineWidth = uPlot.pxRatio;
+  ctx.setLineDash([6 * uPlot.pxRatio, 4 * uPlot.pxRatio]);
+  ctx.font = `${10 * uPlot.pxRatio}px system-ui, sans-serif`;
+  ctx.textAlign = "right";
+  for (const b of NIS_BOUNDS) {
+    const y = u.valToPos(b, "y", true);
+    ctx.beginPath();
+    ctx.moveTo(left, y);
+    ctx.lineTo(left + width, y);
+    ctx.stroke();
+    const label = `χ²(1) ${b === NIS_BOUNDS[0] ? "2.5 %" : "97.5 %"}: ${b}`;
+    const tw = ctx.measureText(label).width, pad = 2 * uPlot.pxRatio, fh = 11 * uPlot.pxRatio;
+    const x = left + width - 4, yb = y - 3 * uPlot.pxRatio;
+    ctx.fillStyle = "rgba(255,255,255,0.85)";
+    ctx.fillRect(x - tw - pad, yb - fh + pad, tw + 2 * pad, fh);
+    ctx.fillStyle = "#dc2626";
+    ctx.fillText(label, x, yb);
+  }
+  ctx.restore();
+}
