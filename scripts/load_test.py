@@ -108,15 +108,17 @@ def flexrig_usable() -> bool:
     return True
 
 
-def start_server(kind: str, speed: float, timeout: float) -> tuple[subprocess.Popen, str, str]:
-    """A server subprocess; returns (process, ws url, kind used)."""
+def start_server(kind: str, speed: float, timeout: float, viser: bool = True
+                 ) -> tuple[subprocess.Popen, str, str]:
+    """A server subprocess (``flexrig serve`` with its 3D view on a free port unless
+    ``viser`` is False); returns (process, ws url, kind used)."""
     port = free_port()
     env = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
     if kind == "auto":
         kind = "flexrig" if flexrig_usable() else "internal"
     if kind == "flexrig":
         cmd = [sys.executable, "-m", "server.cli", "serve", "--port", str(port),
-               "--viser-port", "0", "--speed", str(speed)]
+               "--viser-port", str(free_port() if viser else 0), "--speed", str(speed)]
     else:
         cmd = [sys.executable, str(Path(__file__).resolve()), "--serve-internal", str(port),
                "--speed", str(speed)]
@@ -467,10 +469,41 @@ async def load(url: str, n_clients: int, seconds: float, fps: int, stall: bool,
     return summary
 
 
-def measure_browser_fps(url: str, seconds: float) -> dict:
-    """HOOK (lead): the dashboard's frame rate in a headless browser (e.g. chromium via
-    playwright/CDP: open http_base(url)/, read the page's fps counter)."""
-    raise NotImplementedError("--browser is not implemented yet")
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
+                 "--no-first-run", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync"]
+
+
+def measure_browser_fps(url: str, seconds: float, result: dict, started: threading.Event,
+                        query: str = "") -> None:
+    """The dashboard's rendered frame rate in headless Debian chromium (Playwright), sampled
+    from ``window.__stats`` once per second while the load runs; fills ``result``."""
+    from playwright.sync_api import sync_playwright
+
+    try:
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+            page = browser.new_page(viewport={"width": 1280, "height": 800})
+            page.goto(http_base(url) + "/" + query, wait_until="domcontentloaded")
+            page.wait_for_function("() => window.__stats && window.__stats.frames > 10",
+                                   timeout=60_000)
+            started.set()
+            samples, t_end = [], time.monotonic() + seconds
+            while time.monotonic() < t_end:
+                page.wait_for_timeout(1000)
+                samples.append(page.evaluate("() => ({...window.__stats})"))
+            browser.close()
+        fps = sorted(float(x["fps"]) for x in samples if x.get("fps") is not None)
+        result.update({
+            "fps_min": fps[0] if fps else None,
+            "fps_median": fps[len(fps) // 2] if fps else None,
+            "fps_mean": sum(fps) / len(fps) if fps else None,
+            "samples": len(fps), "frames": samples[-1].get("frames") if samples else None,
+            "gaps": samples[-1].get("gaps") if samples else None, "query": query})
+    except Exception as exc:  # report, do not lose the load figures
+        result["error"] = f"{type(exc).__name__}: {exc}"
+        started.set()
 
 
 # ----------------------------------------------------------------------------- encode bench
@@ -649,7 +682,12 @@ def main(argv=None) -> int:
     p.add_argument("--stall-seconds", type=float, default=20.0)
     p.add_argument("--start-timeout", type=float, default=600.0)
     p.add_argument("--json", action="store_true", help="print one JSON summary")
-    p.add_argument("--browser", action="store_true", help="(hook) dashboard fps in a browser")
+    p.add_argument("--no-viser", action="store_true",
+                   help="start flexrig serve without its 3D view (--viser-port 0)")
+    p.add_argument("--browser", action="store_true",
+                   help="open the dashboard in headless chromium meanwhile; report its fps")
+    p.add_argument("--browser-query", default="",
+                   help="query string for the dashboard URL, e.g. '?viser=on'")
     p.add_argument("--encode-bench", action="store_true",
                    help="frame encode time and size: JSON vs binary vs deflate")
     p.add_argument("--serve-internal", type=int, metavar="PORT", help=argparse.SUPPRESS)
@@ -667,14 +705,24 @@ def main(argv=None) -> int:
     url = a.url
     try:
         if url is None:
-            proc, url, kind = start_server(a.server, a.speed, a.start_timeout)
+            proc, url, kind = start_server(a.server, a.speed, a.start_timeout,
+                                           viser=not a.no_viser)
             if not a.json:
                 print(f"started the {kind} server: {url}", file=sys.stderr)
+        browser: dict = {}
+        bt = None
+        if a.browser:  # the dashboard open in a browser during the whole load
+            started = threading.Event()
+            bt = threading.Thread(target=measure_browser_fps, daemon=True,
+                                  args=(url, a.seconds, browser, started, a.browser_query))
+            bt.start()
+            started.wait(120.0)
         summary = asyncio.run(load(url, a.clients, a.seconds, a.fps, not a.no_stall,
                                    a.stall_start, a.stall_seconds,
                                    None if proc is None else proc.pid))
-        if a.browser:
-            summary["browser"] = measure_browser_fps(url, a.seconds)
+        if bt is not None:
+            bt.join(a.seconds + 60.0)
+            summary["browser"] = browser
     finally:
         if proc is not None:
             proc.terminate()

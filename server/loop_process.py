@@ -87,11 +87,11 @@ STATS_FIELDS: tuple[str, ...] = (
     "compute_us_per_sample", "compute_us_per_sample_max",
     "fault", "flags_latched", "fault_samples", "saturated_samples", "halted",
     "controller_enabled", "controller_mode_code", "trajectory_active",
-    "commands_applied", "commands_rejected", "warmup_s",
+    "commands_applied", "commands_rejected", "warmup_s", "scheduling_code",
 )
 _INT_STATS = {"pid", "sample_index", "batches", "overruns", "fault_samples",
               "saturated_samples", "flags_latched", "commands_applied", "commands_rejected",
-              "controller_mode_code"}
+              "controller_mode_code", "scheduling_code"}
 _BOOL_STATS = {"fault", "halted", "controller_enabled", "trajectory_active"}
 
 
@@ -581,6 +581,7 @@ class LoopSettings:
     batch: int = BATCH
     period_s: float = PERIOD_S
     max_catchup: int = MAX_CATCHUP
+    realtime: bool = True  # raise the loop's scheduling priority (see raise_priority)
 
     def __post_init__(self) -> None:
         if not (isinstance(self.speed, (int, float)) and math.isfinite(self.speed)
@@ -606,6 +607,7 @@ class _Pacer:
         self.rtf_last = math.nan
         self.rtf_min = math.nan
         self.warmup_s = warmup_s
+        self.scheduling_code = 0  # index into SCHEDULING
         self.lateness = np.zeros(LATENESS_WINDOW)
         self.compute = np.zeros(LATENESS_WINDOW)
         self.n_window = 0
@@ -640,7 +642,8 @@ class _Pacer:
                 ("controller_mode_code", CONTROLLER_MODES.index(core.loop.mode)),
                 ("trajectory_active", core.trajectory_active),
                 ("commands_applied", core.commands_applied),
-                ("commands_rejected", core.commands_rejected), ("warmup_s", self.warmup_s)):
+                ("commands_rejected", core.commands_rejected), ("warmup_s", self.warmup_s),
+                ("scheduling_code", self.scheduling_code)):
             v[ix[name]] = float(val)
         st.publish()
 
@@ -701,6 +704,28 @@ class _Pacer:
                 time.sleep(delay)
 
 
+SCHEDULING = ("normal", "nice", "fifo")  # scheduling_code
+RT_PRIORITY = 10  # SCHED_FIFO priority of the loop (1..99; low: above every normal task)
+NICE = -10
+
+
+def raise_priority() -> str:
+    """Put the loop above the web side, a browser and anything else on the machine: SCHED_FIFO
+    where allowed (root, CAP_SYS_NICE or an rtprio limit; the loop sleeps ~80 % of each
+    period and the kernel's RT throttling caps it anyway), else a lower nice value, else
+    nothing. Returns which one it got."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(RT_PRIORITY))
+        return "fifo"
+    except (AttributeError, PermissionError, OSError):
+        pass
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, NICE)
+        return "nice"
+    except (AttributeError, PermissionError, OSError):
+        return "normal"
+
+
 def _child_main(settings: LoopSettings, ring_name: str, stats_name: str, cmd_q,
                 reply_q) -> None:
     """Entry point of the loop process."""
@@ -727,6 +752,8 @@ def _child_main(settings: LoopSettings, ring_name: str, stats_name: str, cmd_q,
         gc.collect()
         gc.freeze()  # the imported world is permanent: keeps later collections short
         pacer = _Pacer(core, settings, stats, cmd_q, reply_q, warmup)
+        pacer.scheduling_code = SCHEDULING.index(raise_priority() if settings.realtime
+                                                 else "normal")
         pacer.publish("running", time.monotonic())
         reply_q.put({"id": None, "event": "ready", "pid": os.getpid(), "warmup_s": warmup,
                      "sample_index": core.k, "commands": list(core.commands)})
@@ -839,6 +866,8 @@ class LoopClient:
         out["heartbeat_age_s"] = time.monotonic() - hb if math.isfinite(hb) else math.inf
         if math.isfinite(raw["controller_mode_code"]):
             out["controller_mode"] = CONTROLLER_MODES[int(raw["controller_mode_code"])]
+        code = raw.get("scheduling_code", math.nan)
+        out["scheduling"] = SCHEDULING[int(code)] if math.isfinite(code) else "normal"
         return out
 
     def reader(self, start: str | int = "now", max_lag_s: float = 1.0) -> RingReader:
@@ -864,9 +893,9 @@ class LoopProcess:
                  ee_start: tuple[float, float] = HOME_POSE, speed: float = 1.0,
                  batch: int = BATCH, period_s: float = PERIOD_S,
                  max_catchup: int = MAX_CATCHUP, ring_seconds: float = 30.0,
-                 start_method: str = START_METHOD):
+                 start_method: str = START_METHOD, realtime: bool = True):
         self.settings = LoopSettings(config, seed, tuple(ee_start), float(speed), batch,
-                                     period_s, max_catchup)
+                                     period_s, max_catchup, bool(realtime))
         if not (math.isfinite(ring_seconds) and ring_seconds >= 2.0):
             raise ValueError(f"ring_seconds must be >= 2, got {ring_seconds!r}")
         if start_method not in ("spawn", "forkserver"):

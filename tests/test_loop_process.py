@@ -10,6 +10,7 @@ poll with generous timeouts. The first run compiles the numba kernels in the loo
 from __future__ import annotations
 
 import math
+import os
 import multiprocessing as mp
 import time
 from multiprocessing import shared_memory
@@ -243,6 +244,9 @@ def test_loop_starts_runs_and_publishes(loop):
     assert s["state"] == "running" and s["pid"] == lp.pid and lp.is_alive()
     assert s["heartbeat_age_s"] < 5.0
     assert s["halted"] is False and s["fault"] is False and s["controller_mode"] == "off"
+    assert s["scheduling"] in ("normal", "nice", "fifo")
+    if os.geteuid() == 0:  # root may always raise its scheduling class
+        assert s["scheduling"] == "fifo"
     k0 = s["sample_index"]
     wait_for(lambda: stats_index(client) > k0 + 400, what="the sample index to grow")
     s2 = client.stats()
