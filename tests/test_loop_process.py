@@ -10,8 +10,8 @@ poll with generous timeouts. The first run compiles the numba kernels in the loo
 from __future__ import annotations
 
 import math
-import os
 import multiprocessing as mp
+import os
 import time
 from multiprocessing import shared_memory
 
