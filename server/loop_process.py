@@ -77,7 +77,7 @@ LATENESS_WINDOW = 500  # batches (5 s at speed 1) of the lateness and compute st
 MAX_COMMANDS_PER_BOUNDARY = 16
 EVENT_HISTORY = 1000  # events the client keeps
 FLAG_FAULT = 8  # rig_emulator.closedloop.FLAG_FAULT (not imported: keeps numba out of here)
-FAULT_BITS = FLAG_NONFINITE | FLAG_FAULT
+FAULT_BITS = FLAG_NONFINITE | FLAG_FAULT | FLAG_SATURATED  # clamped commands latch a fault
 
 LOOP_STATES = ("starting", "warming_up", "running", "stopped", "error")
 STATS_FIELDS: tuple[str, ...] = (
@@ -294,7 +294,9 @@ class LoopCore:
         self.saturated_samples += int(np.count_nonzero(flags & FLAG_SATURATED))
         if n_fault:
             if not self.fault:
-                self._event("fault", reason="non-finite command or estimate", flags=bits)
+                why = ("non-finite command or estimate" if bits & (FLAG_NONFINITE | FLAG_FAULT)
+                       else "saturated command (clamped to the correction limits)")
+                self._event("fault", reason=why, flags=bits)
             self.fault = True
             self.fault_samples += n_fault
             if self.loop.enabled:

@@ -464,6 +464,11 @@ def test_loop_process_matches_an_offline_replay_and_stops_cleanly():
 
         # fault handling, in process: a faulted sample switches the controller off and
         # latches; switching on waits for clear_fault
+        if core.fault:  # the motion may have saturated (a latched fault, same live/offline)
+            assert core.saturated_samples > 0 and live.column("loop_mode_code").max() == 2
+            assert core.command("clear_fault", {})["ok"]
+        if not core.loop.enabled:
+            assert core.command("set_controller", {"enabled": True})["ok"]
         assert core.loop.enabled
         flags = np.array([0, 8, 0], dtype=np.int64)
         core._account(flags, np.zeros((3, 2)), np.zeros((3, 2)))
@@ -474,6 +479,17 @@ def test_loop_process_matches_an_offline_replay_and_stops_cleanly():
         assert core.command("set_controller", {"enabled": True})["ok"]
         core._account(np.zeros(2, dtype=np.int64), np.full((2, 2), np.nan), np.zeros((2, 2)))
         assert core.fault and not core.loop.enabled and core.flags_latched & 4
+        # a saturated (clamped) command latches a fault too, visible in state and stream
+        assert core.command("clear_fault", {})["ok"] and core.mode == "idle"
+        assert core.command("set_controller", {"enabled": True})["ok"]
+        core._account(np.array([0, 1], dtype=np.int64), np.zeros((2, 2)), np.zeros((2, 2)))
+        assert core.fault and core.mode == "fault" and not core.loop.enabled
+        assert core.saturated_samples >= 1
+        assert core.command("get_state", {})["result"]["mode"] == "fault"
+        core.step(40)
+        assert set(ring.read(core.k - 40, core.k).column("loop_mode_code")) == {2.0}
+        assert any(e["type"] == "fault" and "saturated" in e["reason"]
+                   for e in core.take_events())
     finally:
         ring.close()
         ring.unlink()
