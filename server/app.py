@@ -60,6 +60,7 @@ log = logging.getLogger("flexrig.server")
 
 WEB_DIR = Path(__file__).resolve().parent.parent / "web"
 MAX_HEARTBEAT_AGE_S = 0.100
+DEFAULT_MODE = "paper+damping"  # the controller mode whose gains the service starts with
 COMMAND_TIMEOUT_S = 5.0
 START_TIMEOUT_S = 900.0  # a cold numba cache compiles in the loop process (1-2 min)
 REPLY_STATUS = {"invalid": (422, "rejected"), "conflict": (409, "conflict"),
@@ -105,12 +106,16 @@ class Runtime:
 
     def start(self) -> None:
         """Start the loop process (blocks until its kernels are loaded) and the planner."""
+        from estimator_core.controller import ControllerParameters
         from rig_emulator.closedloop import ClosedLoopConfig
         from server import planning
         from server.loop_process import LoopProcess
 
         if self.process is None:
-            self.process = LoopProcess(ClosedLoopConfig(), seed=self.settings.seed,
+            # controller off at start, tuned for the mode the dashboard offers first
+            # (paper+damping: P 10, D 10, K 6; the paper's D 20 is too noisy, README)
+            config = ClosedLoopConfig(controller=ControllerParameters.for_mode(DEFAULT_MODE))
+            self.process = LoopProcess(config, seed=self.settings.seed,
                                        speed=self.settings.speed, ee_start=HOME_POSE)
         self.config = self.process.settings.config or ClosedLoopConfig()
         self.planning = planning
