@@ -6,6 +6,14 @@
 // the picked samples do not shimmer as the window slides) into fixed draw buffers -> uPlot.
 // Pausing stops the copy: the charts keep drawing the frozen draw buffers (zoom works on them)
 // while the ring keeps buffering.
+//
+// Missing data is drawn as a hole, never as a line across it: ingest() stores a break row in
+// the ring wherever the time between consecutive samples jumps by more than BREAK_PERIODS
+// sample periods (the server skipped this client ahead, a reconnect, a hole inside a frame;
+// SIGNALLED_BREAK_PERIODS after a gap notice or a frame with gap > 0), the decimation never
+// lets a bucket span a break row, and the break becomes null in the arrays uPlot draws
+// (its linear paths leave a gap only at null: a NaN is merely skipped by the canvas' lineTo,
+// which joins its neighbours) and NaN in the x-y path (xyPath breaks at non-finite points).
 
 import uPlot from "../node_modules/uplot/dist/uPlot.esm.js";
 import { SampleRing, lowerBound } from "./ring.js";
@@ -16,6 +24,8 @@ const WINDOW_MARGIN_S = 0.5; // extra history copied so the smooth clock never s
 const MAX_RING_SAMPLES = 125000; // per channel; caps memory at ~2 MB per channel
 export const NIS_BOUNDS = [0.00098, 5.02]; // 95 % of chi^2(1): one scalar (1-gauge) innovation
 const NIS_FLOOR = 1e-6;
+export const BREAK_PERIODS = 2.5; // a time step longer than this many sample periods is a hole
+const SIGNALLED_BREAK_PERIODS = 1.5; // ... after a gap notice / a frame with gap > 0
 const XY_POINTS = 2048; // points per x-y path
 const XY_CHANNELS = ["ee_des_x", "ee_des_y", "ee_est_x", "ee_est_y", "ee_true_x", "ee_true_y"]; // log axis: NIS values at or below it are drawn at it
 
@@ -180,6 +190,8 @@ export class Dashboard {
     this.dirty = false; // new samples since the last copy into the draw buffers
     this.forceDraw = true;
     this.lastT = NaN;
+    this.lastK1 = null; // k1 of the previous data frame
+    this.pendingGap = false; // a gap notice or a reconnect came since the last data frame
     this.lastArrive = 0;
     this.simRate = 1; // sim seconds per wall second, smoothed
     this.frameGap = 50; // ms between data frames, smoothed
@@ -191,7 +203,10 @@ export class Dashboard {
     this.nisIn = new Float64Array(MAX_DRAW_POINTS >> 1); // per bucket: NIS samples inside the bounds
     this.nisCnt = new Float64Array(MAX_DRAW_POINTS >> 1); // per bucket: finite NIS samples
     this.dec = null; // what the draw buffers hold (see copyWindow)
-    this.stats = { nisInside: NaN, nisCount: 0, stride: 1, points: 0 };
+    this.breakSlots = []; // draw-buffer indices of the breaks (null in plotData)
+    this.drawVersion = 0; // +1 per copy into the draw buffers
+    this.plotCache = Object.create(null); // channel -> {v, a}: plotData's arrays with nulls
+    this.stats = { nisInside: NaN, nisCount: 0, stride: 1, points: 0, breaks: 0 };
     this.charts = [];
     this.timeCharts = [];
     this.build();
@@ -211,6 +226,14 @@ export class Dashboard {
   /** Longest window the ring can hold at the current rate. */
   get maxWindowS() {
     return this.ring ? Math.min(MAX_WINDOW_S, this.ring.cap / this.rate - 2 * WINDOW_MARGIN_S) : MAX_WINDOW_S;
+  }
+
+  /**
+   * The stream skipped ahead (a gap notice) or reconnected: the next frame does not continue
+   * the stored samples, so a hole before it is a break even if the time jump is short.
+   */
+  noteGap() {
+    this.pendingGap = true;
   }
 
   /** Append one parsed data frame; returns the number of samples stored. */
@@ -235,11 +258,34 @@ export class Dashboard {
     let s = 0, m = 0;
     const nis = cols.nis;
     if (nis) for (let i = 0; i < n; i++) { const v = nis[i]; if (v === v) { s += v; m++; } }
-    this.ring.push(cols, n, { nis_fmean: m ? s / m : NaN });
+    const derived = { nis_fmean: m ? s / m : NaN };
+    // holes: wherever consecutive samples (the newest stored one, then the frame's) are more
+    // than BREAK_PERIODS sample periods apart, a break row goes in between; whatever the
+    // server said, or did not say, about the skip
+    const signalled = this.pendingGap || frame.gap > 0 ||
+      (frame.k0 != null && this.lastK1 != null && frame.k0 !== this.lastK1);
+    this.pendingGap = false;
+    if (frame.k1 != null) this.lastK1 = frame.k1;
+    const period = 1 / this.rate;
+    const maxStep = (signalled ? SIGNALLED_BREAK_PERIODS : BREAK_PERIODS) * period;
+    let prev = this.ring.size ? this.ring.last("t") : NaN;
+    let from = 0, broke = false;
+    for (let i = 0; i < n; i++) {
+      const ti = t[i];
+      if (ti - prev > maxStep) { // false for NaN
+        this.ring.push(cols, i - from, derived, from);
+        this.ring.pushBreak({ t: prev + Math.min(period, (ti - prev) / 2) });
+        this.stats.breaks++;
+        from = i;
+        broke = true;
+      }
+      prev = ti;
+    }
+    this.ring.push(cols, n - from, derived, from);
 
     const now = performance.now();
     const tNew = t[n - 1];
-    if (this.lastArrive && Number.isFinite(this.lastT)) {
+    if (this.lastArrive && Number.isFinite(this.lastT) && !broke) {
       const dw = now - this.lastArrive;
       if (dw > 1 && dw < 2000) {
         this.frameGap += 0.1 * (dw - this.frameGap);
@@ -302,7 +348,7 @@ export class Dashboard {
     const xMin = this.tp - this.windowS, xMax = this.tp;
     for (const u of this.timeCharts) {
       u.batch(() => {
-        if (this.dirty || this.forceDraw) u.setData(u._flexData(this.drawN), false);
+        if (this.dirty || this.forceDraw) u.setData(u._flexData(), false);
         u.setScale("x", { min: xMin, max: xMax });
       });
     }
@@ -322,11 +368,17 @@ export class Dashboard {
    * index, so they do not shimmer as the window slides, and a full bucket never changes: the
    * next copy shifts the computed ones and only computes the new ones (cost per frame ~ the
    * new samples, not the window).
+   *
+   * A bucket that holds a break row (see ingest) is not min/max'ed across it: its two points
+   * are the break (NaN; null in plotData) and the sample next to it on the side with more of
+   * the bucket's samples, in time order, so no point or line joins the two sides.
    */
   copyWindow() {
     const ring = this.ring;
     const size = ring.size;
     const tv = ring.view("t", size);
+    const brk = ring.breakIndices(size); // view indices of the break rows
+    const slots = (this.breakSlots = []);
     const i0 = lowerBound(tv, this.lastT - this.windowS - WINDOW_MARGIN_S - 0.1);
     const n = size - i0;
     const maxBuckets = Math.min(MAX_DRAW_POINTS >> 1, Math.max(256, this.plotWidth()));
@@ -339,6 +391,7 @@ export class Dashboard {
         const dst = this.buf[ch];
         for (let i = i0, j = 0; i < size; i++, j++) dst[j] = src[i];
       }
+      for (const r of brk) if (r >= i0) slots.push(r - i0);
       this.finishCopy(n, 1);
       const nis = ring.view("nis", size);
       let inside = 0, cnt = 0;
@@ -381,21 +434,56 @@ export class Dashboard {
       const b = firstB + q;
       return [Math.max(b * stride, abs0) - abs0, Math.min((b + 1) * stride, absEnd) - abs0];
     };
+    // a bucket with break rows: the view indices its two points are taken from (null when none)
+    const split = (a, e) => {
+      let k = lowerBound(brk, a);
+      if (k >= brk.length || brk[k] >= e) return null;
+      const r1 = brk[k];
+      while (k + 1 < brk.length && brk[k + 1] < e) k++;
+      const r2 = brk[k];
+      const before = r1 - a, after = e - 1 - r2;
+      if (before === 0 && after === 0) return [r1, r2]; // only break rows
+      return before >= after ? [r1 - 1, r1] : [r2, r2 + 1];
+    };
     const todo = [];
-    for (let q = 0; q < nb; q++) if (q < q0 || q >= q1) todo.push(q);
-    const tb = this.buf.t;
-    for (const q of todo) {
+    const splits = [];
+    for (let q = 0; q < nb; q++) {
+      if (q < q0 || q >= q1) {
+        todo.push(q);
+        const [a, e] = range(q);
+        splits.push(brk.length ? split(a, e) : null);
+      }
+    }
+    // break slots of all buckets (kept or recomputed): the buckets that hold a break row
+    for (let k = 0; k < brk.length; k++) {
+      const q = Math.floor((abs0 + brk[k]) / stride) - firstB;
+      if (q < 0 || q >= nb || (k > 0 && Math.floor((abs0 + brk[k - 1]) / stride) - firstB === q)) continue;
       const [a, e] = range(q);
-      tb[2 * q] = tv[a];
-      tb[2 * q + 1] = tv[(a + e - 1) >> 1];
+      const [s0, s1] = split(a, e);
+      if (brk.includes(s0)) slots.push(2 * q);
+      if (brk.includes(s1)) slots.push(2 * q + 1);
+    }
+    const tb = this.buf.t;
+    for (let w = 0; w < todo.length; w++) {
+      const q = todo[w], sp = splits[w];
+      const [a, e] = range(q);
+      tb[2 * q] = tv[sp ? sp[0] : a];
+      tb[2 * q + 1] = tv[sp ? sp[1] : (a + e - 1) >> 1];
     }
     for (const ch of STORED_CHANNELS) {
       if (ch === "t") continue;
       const src = ring.view(ch, size);
       const dst = this.buf[ch];
       const state = STATE_CHANNELS.has(ch);
-      for (const q of todo) {
+      for (let w = 0; w < todo.length; w++) {
+        const q = todo[w], sp = splits[w];
         const [a, e] = range(q);
+        if (sp) {
+          // break rows are NaN in every channel but t
+          dst[2 * q] = src[sp[0]];
+          dst[2 * q + 1] = src[sp[1]];
+          continue;
+        }
         if (state) {
           dst[2 * q] = src[a];
           dst[2 * q + 1] = src[e - 1];
@@ -452,8 +540,32 @@ export class Dashboard {
       for (let j = 0; j < m; j++) if (b[j] < NIS_FLOOR) b[j] = NIS_FLOOR;
     }
     this.drawN = m;
+    this.drawVersion++;
     this.stats.stride = stride;
     this.stats.points = m;
+  }
+
+  /**
+   * What uPlot draws for a channel: its draw buffer, with null at the break slots. uPlot's
+   * line paths leave a hole (clip) only at null; a NaN point is skipped by the canvas' lineTo,
+   * so its neighbours get joined (spanGaps is off, so a null is never bridged either). Without
+   * breaks in view this is the typed buffer itself (no copy); with, a plain array rebuilt once
+   * per copy.
+   */
+  plotData(ch) {
+    const n = this.drawN;
+    const b = this.buf[ch];
+    if (ch === "t" || !this.breakSlots.length) return b.subarray(0, n);
+    let c = this.plotCache[ch];
+    if (!c) c = this.plotCache[ch] = { v: -1, a: [] };
+    if (c.v !== this.drawVersion) {
+      const a = c.a;
+      a.length = n;
+      for (let j = 0; j < n; j++) a[j] = b[j];
+      for (const j of this.breakSlots) if (j < n) a[j] = null;
+      c.v = this.drawVersion;
+    }
+    return c.a;
   }
 
   setNisInside(inside, cnt) {
@@ -468,9 +580,12 @@ export class Dashboard {
     return Math.ceil(w);
   }
 
-  /** The x-y path of the window: every s-th sample (pairs kept together, aligned stride). */
-  drawXY(xMin, xMax) {
-    const u = this.xy;
+  /**
+   * The x-y path of the window into xyBuf: every s-th sample (pairs kept together, aligned
+   * stride), with a NaN point wherever a break row lies between two picked samples (xyPath
+   * lifts the pen there). Returns the number of points.
+   */
+  xyWindow(xMax) {
     const ring = this.ring;
     const size = ring.size;
     const tv = ring.view("t", size);
@@ -480,16 +595,40 @@ export class Dashboard {
     while (n / stride > XY_POINTS) stride *= 2;
     const abs0 = ring.count - size;
     const first = i0 + ((stride - ((abs0 + i0) % stride)) % stride);
-    const xyb = this.xyBuf || (this.xyBuf = Object.fromEntries(XY_CHANNELS.map((c) => [c, new Float64Array(XY_POINTS + 1)])));
-    let m = 0;
+    const brk = ring.breakIndices(size);
+    const need = XY_POINTS + 2 + brk.length;
+    if (!this.xyIdx || this.xyIdx.length < need) {
+      const cap = Math.max(need, XY_POINTS + 64);
+      this.xyIdx = new Int32Array(cap);
+      this.xyBuf = Object.fromEntries(XY_CHANNELS.map((c) => [c, new Float64Array(cap)]));
+    }
+    // view indices of the points, -1 = a break
+    const idx = this.xyIdx;
+    let m = 0, kb = lowerBound(brk, first), last = -1;
+    const add = (i) => {
+      let isBreak = false;
+      if (kb < brk.length && brk[kb] <= i) {
+        if (last >= 0) idx[m++] = -1; // one NaN point for the break(s) since the last point
+        while (kb < brk.length && brk[kb] <= i) isBreak = brk[kb++] === i;
+      }
+      if (!isBreak) idx[m++] = i;
+      last = i;
+    };
+    for (let i = first; i < size; i += stride) add(i);
+    if (size > 0 && last !== size - 1) add(size - 1); // the newest point ends the path
     for (const ch of XY_CHANNELS) {
       const src = ring.view(ch, size);
-      const dst = xyb[ch];
-      let j = 0;
-      for (let i = first; i < size; i += stride) dst[j++] = src[i];
-      if (j === 0 || (size - 1 - first) % stride !== 0) dst[j++] = src[size - 1]; // the newest point ends the path
-      m = j;
+      const dst = this.xyBuf[ch];
+      for (let j = 0; j < m; j++) dst[j] = idx[j] < 0 ? NaN : src[idx[j]];
     }
+    return m;
+  }
+
+  /** Draw the x-y chart (xyWindow's points). */
+  drawXY(xMin, xMax) {
+    const u = this.xy;
+    const m = this.xyWindow(xMax);
+    const xyb = this.xyBuf;
     const sl = (ch) => xyb[ch].subarray(0, m);
     const data = [null, [sl("ee_des_x"), sl("ee_des_y")], [sl("ee_est_x"), sl("ee_est_y")], [sl("ee_true_x"), sl("ee_true_y")]];
     this.xyData = data;
@@ -583,7 +722,7 @@ export class Dashboard {
         show: s.show !== false,
         value: s.value,
         points: { show: false },
-        spanGaps: true,
+        spanGaps: false, // null = a break in the data (see plotData)
       })),
     ];
     const hooks = {
@@ -606,7 +745,7 @@ export class Dashboard {
       hooks,
     };
     const u = new uPlot(opts, [new Float64Array(0), ...names.map(() => new Float64Array(0))], el);
-    u._flexData = (n) => [buf.t.subarray(0, n), ...names.map((ch) => buf[ch].subarray(0, n))];
+    u._flexData = () => [self.plotData("t"), ...names.map((ch) => self.plotData(ch))];
     return u;
   }
 

@@ -63,6 +63,7 @@ const stream = new TelemetryStream(() => wsUrl("/ws/telemetry", { ack: "1" }), {
       case "gap":
         stats.gaps++;
         info.gapSamples += f.missed || 0;
+        dash.noteGap(); // the next frame does not continue the stored samples: a hole
         if (f.events.length) showEvents(f.events);
         break;
       case "meta":
@@ -71,6 +72,7 @@ const stream = new TelemetryStream(() => wsUrl("/ws/telemetry", { ack: "1" }), {
         limitWindowOptions();
         // a (re)connection: the hello carries the recent history, start the log from it
         if (f.hello) {
+          dash.noteGap(); // a (re)connection resumes wherever the loop is now
           eventLines.length = 0;
           lastEventSeq = -1;
           showEvents(f.events);
