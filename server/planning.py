@@ -147,12 +147,18 @@ class TrajectoryPlanner:
                 traj = LineTrajectory(start=start, end=_point(spec["end"], "end"),
                                       duration=duration, hold_before=hold, hold_after=hold)
             elif kind == "circle":
+                center = _point(spec["center"], "center")
+                # the first point defaults to the tail pose: the circle starts at the angle of
+                # the tail pose seen from the center (exactly the tail pose when it lies on the
+                # circle; the top, like the CLI, when it is the center itself)
+                dx, dy = tail_pose[0] - center[0], tail_pose[1] - center[1]
+                angle = math.atan2(dy, dx) if math.hypot(dx, dy) > 1e-12 else math.pi / 2
                 traj = CircleTrajectory(
-                    center=_point(spec["center"], "center"),
+                    center=center,
                     radius=_number(spec["radius"], "radius", positive=True, unit="m"),
                     duration=duration,
                     turns=_number(spec.get("turns", 1.0), "turns", positive=True, unit="turns"),
-                    hold_before=hold, hold_after=hold)
+                    start_angle=angle, hold_before=hold, hold_after=hold)
             else:
                 wps = spec["waypoints"]
                 if not isinstance(wps, (list, tuple)) or not 2 <= len(wps) <= MAX_WAYPOINTS:
