@@ -631,6 +631,25 @@ def test_serve_prints_a_generated_token_when_not_local(capsys, monkeypatch):
 
 # ----------------------------------------------------------------------------- stale loop
 
+def test_a_circle_starts_where_the_rig_is_when_that_lies_on_it(api):
+    """A circle's first point defaults to the commanded pose: the circle starts at the angle
+    of the pose seen from its center; a pose off the circle is 409 unless approach."""
+    go_home(api)
+    on_circle = {"type": "circle", "center": [HOME[0] + 0.02, HOME[1]], "radius": 0.02,
+                 "duration": 1.5}
+    r = api.post("/api/trajectories", json=on_circle)
+    assert r.status_code == 200, r.text
+    assert r.json()["trajectory"]["start"] == pytest.approx(list(HOME), abs=1e-12)
+    wait_idle(api)
+    assert state(api)["commanded_pose"] == pytest.approx(list(HOME), abs=1e-9)
+    off_circle = {**on_circle, "radius": 0.03}
+    assert_error(api.post("/api/trajectories", json=off_circle), 409, "approach")
+    r = api.post("/api/trajectories", json={**off_circle, "approach": True})
+    assert r.status_code == 200, r.text
+    assert r.json()["trajectory"]["approach"] is True
+    wait_idle(api)
+    go_home(api)
+
 
 def test_health_503_while_the_loop_stalls(api):
     pid = api.get("/api/state").json()["loop"]["pid"]
@@ -657,22 +676,3 @@ def test_zz_health_503_and_clear_errors_once_the_loop_is_stopped(api):
     body = json.loads(api.get("/api/health").text)
     assert body["heartbeat_age_s"] is None or math.isfinite(body["heartbeat_age_s"])
 
-
-def test_a_circle_starts_where_the_rig_is_when_that_lies_on_it(api):
-    """A circle's first point defaults to the commanded pose: the circle starts at the angle
-    of the pose seen from its center; a pose off the circle is 409 unless approach."""
-    go_home(api)
-    on_circle = {"type": "circle", "center": [HOME[0] + 0.02, HOME[1]], "radius": 0.02,
-                 "duration": 1.5}
-    r = api.post("/api/trajectories", json=on_circle)
-    assert r.status_code == 200, r.text
-    assert r.json()["trajectory"]["start"] == pytest.approx(list(HOME), abs=1e-12)
-    wait_idle(api)
-    assert state(api)["commanded_pose"] == pytest.approx(list(HOME), abs=1e-9)
-    off_circle = {**on_circle, "radius": 0.03}
-    assert_error(api.post("/api/trajectories", json=off_circle), 409, "approach")
-    r = api.post("/api/trajectories", json={**off_circle, "approach": True})
-    assert r.status_code == 200, r.text
-    assert r.json()["trajectory"]["approach"] is True
-    wait_idle(api)
-    go_home(api)
