@@ -470,9 +470,10 @@ def test_loop_process_matches_an_offline_replay_and_stops_cleanly():
         if not core.loop.enabled:
             assert core.command("set_controller", {"enabled": True})["ok"]
         assert core.loop.enabled
+        n_faulted = core.fault_samples
         flags = np.array([0, 8, 0], dtype=np.int64)
         core._account(flags, np.zeros((3, 2)), np.zeros((3, 2)))
-        assert core.fault and not core.loop.enabled and core.fault_samples == 1
+        assert core.fault and not core.loop.enabled and core.fault_samples == n_faulted + 1
         refused = core.command("set_controller", {"enabled": True})
         assert refused["ok"] is False and "clear_fault" in refused["error"]
         assert core.command("clear_fault", {})["result"] == {"cleared": True}
@@ -484,7 +485,7 @@ def test_loop_process_matches_an_offline_replay_and_stops_cleanly():
         assert core.command("set_controller", {"enabled": True})["ok"]
         core._account(np.array([0, 1], dtype=np.int64), np.zeros((2, 2)), np.zeros((2, 2)))
         assert core.fault and core.mode == "fault" and not core.loop.enabled
-        assert core.saturated_samples >= 1
+        assert core.saturated_samples >= 1 and core.fault_samples > n_faulted + 1
         assert core.command("get_state", {})["result"]["mode"] == "fault"
         core.step(40)
         assert set(ring.read(core.k - 40, core.k).column("loop_mode_code")) == {2.0}
