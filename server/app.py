@@ -17,7 +17,6 @@ running), ``timeout`` (504) and ``internal`` (500). A rejected request changes n
 from __future__ import annotations
 
 import logging
-import math
 import secrets
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -25,7 +24,6 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Annotated, Any
 
-import numpy as np
 from fastapi import Body, Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
@@ -54,6 +52,7 @@ from server.api_models import (
     allowed_fields,
     given_fields,
 )
+from server.jsonable import jsonable as _jsonable
 from server.settings import Settings
 
 log = logging.getLogger("flexrig.server")
@@ -583,19 +582,3 @@ def _short(value: Any, limit: int = 60) -> str:
     return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
-def _jsonable(value: Any) -> Any:
-    """JSON-safe copy: numpy to Python, non-finite numbers to None."""
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        v = float(value)
-        return v if math.isfinite(v) else None
-    return value

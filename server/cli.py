@@ -32,6 +32,7 @@ from estimator_core.trajectories import (
     PointToPointTrajectory,
     validate_trajectory,
 )
+from server.jsonable import jsonable as _jsonable
 
 PROG = "flexrig"
 TRAJECTORY_TYPES = ("line", "circle", "p2p")
@@ -381,23 +382,6 @@ def build_parser() -> argparse.ArgumentParser:
 # ----------------------------------------------------------------------------- output
 
 
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        v = float(value)
-        return v if math.isfinite(v) else None
-    if isinstance(value, Path):
-        return str(value)
-    return value
 
 
 def _format(value: Any) -> str:

@@ -15,9 +15,9 @@ import math
 import os
 import signal
 import socket
-import time
 
 import pytest
+from _support import wait_for as _wait_for
 from fastapi.testclient import TestClient
 
 from server.app import create_app
@@ -44,14 +44,9 @@ def api():
         yield client
 
 
+
 def wait_for(predicate, what: str, timeout: float = WAIT_S):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}")
+    return _wait_for(predicate, what, timeout)
 
 
 def state(api) -> dict:

@@ -17,6 +17,7 @@ from multiprocessing import shared_memory
 
 import numpy as np
 import pytest
+from _support import wait_for as _wait_for
 
 from estimator_core.params import HOME_POSE
 from server.loop_process import LoopCore, LoopProcess
@@ -52,14 +53,9 @@ def ring():
     r.unlink()
 
 
+
 def wait_for(predicate, timeout: float = 60.0, what: str = "condition"):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}")
+    return _wait_for(predicate, what, timeout)
 
 
 # ----------------------------------------------------------------------------- ring

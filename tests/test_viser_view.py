@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import socket
 import threading
-import time
 
 import msgspec
 import numpy as np
 import pytest
 import zstandard
+from _support import wait_for as _wait_for
 
 from estimator_core.dae_ukf import DaeUkfParameters
 from estimator_core.estimator import EstimatorParameters
@@ -112,14 +112,9 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def wait_for(predicate, timeout=30.0, what="condition"):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.01)
-    raise AssertionError(f"timed out waiting for {what}")
+
+def wait_for(predicate, timeout: float = 30.0, what: str = "condition"):
+    return _wait_for(predicate, what, timeout)
 
 
 def wait_drawn(view, count_before):

@@ -23,6 +23,7 @@ import numpy as np
 import orjson
 import pytest
 import uvicorn
+from _support import wait_for as _wait_for
 from fastapi import FastAPI
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
@@ -112,14 +113,9 @@ def token_server(loop):
     s.close()
 
 
+
 def wait_for(predicate, timeout: float = 30.0, what: str = "condition"):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}")
+    return _wait_for(predicate, what, timeout)
 
 
 def recv(ws, timeout: float = 10.0) -> dict:
