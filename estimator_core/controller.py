@@ -46,12 +46,15 @@ from .params import ParameterError, RigParameters
 CONTROLLER_MODES = ("off", "paper", "damping", "paper+damping")
 FEEDTHROUGH_SOURCES = ("exact", "table")
 
-# documented bounds of the tunable values (the stable set of the stability map, README)
+# documented bounds of the tunable values: the box of the stability map (issue 10 criterion:
+# no growth after the motion, within 0.5 mm for 60 s at rest on seeds 0-4) that is stable for
+# both modes. D 15 and above self-excite with the paper's 1-mode estimator (README).
 P_BOUNDS = (5.0, 20.0)  # s^-2
-D_BOUNDS = (5.0, 20.0)  # s^-1
+D_BOUNDS = (5.0, 12.5)  # s^-1
 EXPLORE_BOUNDS = (0.0, 200.0)  # P and D of the stability map (explore=True), exclusive of 0
 K_BOUNDS = (0.0, 20.0)  # s^-1, added 2 zeta_1 omega_1 of the first mode
 RETURN_BOUNDS_HZ = (0.05, 5.0)
+PAPER_GAINS = (5.0, 20.0)  # P s^-2, D s^-1 of the paper's experiment (outside the box here)
 
 # indices into ControllerKernelParams.values
 _P, _D, _K, _WR, _ALIM, _VLIM, _STROKE, _COND, _T, _X10, _X20, _LJ, _L2, _L = range(14)
@@ -79,8 +82,8 @@ class ControllerParameters:
     """Tuning of the end-effector controller (SI units). Validated on construction; the gain
     bounds are the stable set of the stability map (README)."""
 
-    P: float = 5.0  # s^-2, paper
-    D: float = 20.0  # s^-1, paper
+    P: float = PAPER_GAINS[0]  # s^-2, the paper's P
+    D: float = D_BOUNDS[1]  # s^-1: the paper's 20 self-excites here; the nearest in the box
     K: float = 6.0  # s^-1, modal damping gain (added 2 zeta_1 omega_1)
     compensation: bool = True  # G_c (19) on the PD signals
     compensator: CompensatorParameters | None = None  # None: from the model's first mode
@@ -88,14 +91,28 @@ class ControllerParameters:
     feedthrough: str = "exact"  # 'exact' J_r(s) every sample, or the paper's 'table'
     return_frequency_hz: float = 0.5  # w_r / 2 pi of the return to zero when switched off
     cond_max: float = COND_MAX
-    explore: bool = False  # True: P, D only > 0 (the stability map probes outside the bounds)
+    explore: bool = False  # the same as allow_unstable (the stability map's older name)
+    allow_unstable: bool = False  # True: P, D in (0, 200] outside the validated (stable) box
 
     def __post_init__(self) -> None:
-        if not isinstance(self.explore, bool):
-            raise ParameterError(f"explore must be True or False, got {self.explore!r}")
-        p_b, d_b = (EXPLORE_BOUNDS, EXPLORE_BOUNDS) if self.explore else (P_BOUNDS, D_BOUNDS)
-        object.__setattr__(self, "P", _bounded("P", self.P, *p_b, "s^-2"))
-        object.__setattr__(self, "D", _bounded("D", self.D, *d_b, "s^-1"))
+        for name in ("explore", "allow_unstable"):
+            if not isinstance(getattr(self, name), bool):
+                raise ParameterError(f"{name} must be True or False, got "
+                                     f"{getattr(self, name)!r}")
+        wide = self.explore or self.allow_unstable
+        p_b, d_b = (EXPLORE_BOUNDS, EXPLORE_BOUNDS) if wide else (P_BOUNDS, D_BOUNDS)
+        for name, bounds, unit in (("P", p_b, "s^-2"), ("D", d_b, "s^-1")):
+            value = getattr(self, name)
+            try:
+                object.__setattr__(self, name, _bounded(name, value, *bounds, unit))
+            except ParameterError as err:
+                if wide:
+                    raise
+                raise ParameterError(
+                    f"{err}: outside it the closed loop was found unstable or not checked "
+                    f"(stability map, README); pass allow_unstable=True (API "
+                    f'"allow_unstable": true, CLI --allow-unstable-gains) to use it anyway'
+                ) from None
         if self.P <= 0 or self.D <= 0:
             raise ParameterError("controller P and D must be > 0")
         object.__setattr__(self, "K", _bounded("damping gain K", self.K, *K_BOUNDS, "s^-1"))
@@ -117,14 +134,31 @@ class ControllerParameters:
 
     @classmethod
     def for_mode(cls, mode: str, **overrides) -> ControllerParameters:
-        """Documented defaults of a controller mode (README): `paper` P = 5 s^-2, D = 20 s^-1
-        (the paper's); `paper+damping` P = 10 s^-2, D = 10 s^-1, K = 6 s^-1; `damping` and
-        `off` K = 6 s^-1. ``overrides`` replace single fields."""
+        """Documented defaults of a controller mode (README): `paper` the paper's P = 5 s^-2
+        and the box's largest D (the paper's D = 20 s^-1 self-excites on this rig; it stays
+        reachable with ``allow_unstable=True``); `paper+damping` P = 10 s^-2, D = 10 s^-1,
+        K = 6 s^-1; `damping` and `off` K = 6 s^-1. ``overrides`` replace single fields."""
         if mode not in CONTROLLER_MODES:
             raise ParameterError(f"controller mode must be one of {CONTROLLER_MODES}, "
                                  f"got {mode!r}")
-        base = {"paper": {}, "paper+damping": {"P": 10.0, "D": 10.0}}.get(mode, {})
+        base = {"paper+damping": {"P": 10.0, "D": 10.0}}.get(mode, {})
         return cls(**{**base, **overrides})
+
+    @property
+    def within_box(self) -> bool:
+        """P and D inside the validated (stable) box."""
+        return (P_BOUNDS[0] <= self.P <= P_BOUNDS[1]) and (D_BOUNDS[0] <= self.D <= D_BOUNDS[1])
+
+    @property
+    def warning(self) -> str | None:
+        """What to show the operator when the gains lie outside the validated box (None
+        inside it)."""
+        if self.within_box:
+            return None
+        return (f"gains P = {self.P:g} s^-2, D = {self.D:g} s^-1 are outside the validated "
+                f"box P in [{P_BOUNDS[0]:g}, {P_BOUNDS[1]:g}] s^-2, D in [{D_BOUNDS[0]:g}, "
+                f"{D_BOUNDS[1]:g}] s^-1: the closed loop may self-excite (stability map, "
+                f"README)")
 
     @property
     def tau_off(self) -> float:

@@ -660,10 +660,15 @@ def simulate_closed_loop(trajectory: Trajectory, config: ClosedLoopConfig,
 
 
 STABILITY_P = (1.0, 5.0, 10.0, 20.0)  # s^-2, the issue's grid
-STABILITY_D = (5.0, 10.0, 20.0, 40.0)  # s^-1
+STABILITY_D = (5.0, 10.0, 12.5, 15.0, 20.0, 40.0)  # s^-1 (12.5 and 15 resolve the boundary)
+STABILITY_WINDOW_S = 2.0  # window of the decay and growth tests
+REST_BAND = 0.5e-3  # m: at rest the tip must stay within this; growth above it is unstable
+REST_DURATION_S = 60.0  # s of the at-rest check
+REST_SEEDS = (0, 1, 2, 3, 4)
+GROWTH_TOLERANCE = 0.05  # a 2 s-window maximum may exceed an earlier one by at most 5 %
 
 
-def decay_ratio(run: ClosedLoopRun, window_s: float = 2.0) -> float:
+def decay_ratio(run: ClosedLoopRun, window_s: float = STABILITY_WINDOW_S) -> float:
     """Largest tracking error over the last ``window_s`` of the run divided by the largest over
     the first ``window_s`` after the motion (< 1: the response decays)."""
     err = np.linalg.norm(run.ee_true - run.ee_des, axis=1)
@@ -675,44 +680,213 @@ def decay_ratio(run: ClosedLoopRun, window_s: float = 2.0) -> float:
     return float(np.max(err[late]) / max(float(np.max(err[early])), 1e-12))
 
 
-def is_stable(run: ClosedLoopRun, window_s: float = 2.0) -> bool:
-    """Stable: finite, never saturated or faulted, and the tracking error over the last
+def window_maxima(err: np.ndarray, t: np.ndarray, t_from: float,
+                  window_s: float = STABILITY_WINDOW_S, T: float | None = None) -> np.ndarray:
+    """Largest ``err`` in each whole ``window_s`` window from ``t_from`` on (a trailing partial
+    window is left out); ``t`` the sample times, uniformly spaced by ``T`` (default: from
+    ``t``)."""
+    k0 = int(np.searchsorted(t, t_from - 1e-12))
+    if T is None:
+        if t.size < 2:
+            return np.zeros(0)
+        T = float(t[1] - t[0])
+    n = max(int(round(window_s / T)), 1)
+    count = (t.size - k0) // n
+    if count <= 0:
+        return np.zeros(0)
+    return np.max(np.asarray(err[k0:k0 + count * n]).reshape(count, n), axis=1)
+
+
+def growth_ratio(maxima: np.ndarray, band: float = REST_BAND) -> float:
+    """Largest rise of a window maximum above ``band`` over the smallest earlier one, that
+    one taken as at least ``band`` (0: no window after the first is above the band; <= 1:
+    never rose). Against the running minimum, not the previous window, so slow creeping
+    growth into a limit cycle (1 % per window) is caught as well as a jump; the floor at the
+    band keeps noise below it out (0.45 -> 0.52 mm is a rise of 4 % above the band, not
+    16 %)."""
+    worst = 0.0
+    lowest = np.inf
+    for w in np.asarray(maxima, dtype=float):
+        if not np.isfinite(w):
+            return float("inf")
+        if w > band and np.isfinite(lowest):
+            worst = max(worst, w / max(lowest, band))
+        lowest = min(lowest, w)
+    return float(worst)
+
+
+def post_motion_growth(run: ClosedLoopRun, window_s: float = STABILITY_WINDOW_S,
+                       band: float = REST_BAND) -> float:
+    """:func:`growth_ratio` of the 2 s-window maxima of the tracking error after the motion."""
+    err = np.linalg.norm(run.ee_true - run.ee_des, axis=1)
+    if not np.all(np.isfinite(err)):
+        return float("inf")
+    return growth_ratio(window_maxima(err, run.t, float(run.trajectory.motion_end), window_s),
+                        band)
+
+
+@dataclass(frozen=True)
+class RestCheck:
+    """The closed loop switched on at rest (no motion, only the feedback acts) for
+    ``duration_s``: the largest tip error, its growth over 2 s windows and the flags."""
+
+    seed: int
+    duration_s: float
+    max_error_mm: float
+    growth_ratio: float
+    window_maxima_mm: tuple[float, ...]
+    saturated_samples: int
+    fault_samples: int
+
+    @property
+    def stable(self) -> bool:
+        return bool(np.isfinite(self.max_error_mm) and self.max_error_mm <= 1e3 * REST_BAND
+                    and not self.saturated_samples and not self.fault_samples)
+
+
+def rest_check(config: ClosedLoopConfig, seed: int, duration_s: float = REST_DURATION_S,
+               pose: tuple[float, float] | None = None, chunk: int = 8000) -> RestCheck:
+    """Start the closed loop at rest at ``pose`` (default: home) with the controller on in
+    ``config.mode`` and hold it for ``duration_s`` on sensor seed ``seed``: a self-exciting
+    gain point grows from the sensor noise alone (issue 10)."""
+    from estimator_core.params import HOME_POSE
+    from estimator_core.trajectories import HoldTrajectory
+
+    if not (np.isfinite(duration_s) and duration_s > 0):
+        raise ValueError(f"duration_s must be finite and > 0, got {duration_s!r}")
+    pose = tuple(HOME_POSE) if pose is None else tuple(float(v) for v in pose)
+    loop = ClosedLoop(config, np.random.default_rng(seed), pose)
+    loop.start(HoldTrajectory(pose))
+    n_total = int(round(duration_s / loop.rig.T))
+    errs, flags = [], []
+    done = 0
+    while done < n_total:
+        n = min(chunk, n_total - done)
+        e, _, c, p_des, _ = loop.advance(n)
+        errs.append(np.linalg.norm(e.ee - p_des, axis=1))
+        flags.append(c.flags)
+        done += n
+    err = np.concatenate(errs)
+    fl = np.concatenate(flags)
+    t = (np.arange(err.size) + 1) * loop.rig.T
+    maxima = window_maxima(err, t, 0.0)
+    finite = bool(np.all(np.isfinite(err)))
+    return RestCheck(seed=int(seed), duration_s=float(duration_s),
+                     max_error_mm=1e3 * float(np.max(err)) if finite else float("inf"),
+                     growth_ratio=growth_ratio(maxima) if finite else float("inf"),
+                     window_maxima_mm=tuple(float(1e3 * w) for w in maxima),
+                     saturated_samples=int(np.count_nonzero(fl & FLAG_SAT)),
+                     fault_samples=int(np.count_nonzero(fl & (FLAG_FAULT | FLAG_NONF))))
+
+
+def is_stable(run: ClosedLoopRun, window_s: float = STABILITY_WINDOW_S,
+              rest: tuple[RestCheck, ...] = ()) -> bool:
+    """Stable: finite, never saturated or faulted; the tracking error over the last
     ``window_s`` of the run is below 1 mm or below its level in the first ``window_s`` after
-    the motion (a decaying response; the open loop, with its 0.7 % damped mode, passes)."""
+    the motion (a decaying response; the open loop, with its 0.7 % damped mode, passes); after
+    the motion no ``window_s``-window maximum above 0.5 mm exceeds an earlier one by more than
+    5 % (growth after the motion); and every at-rest check in ``rest`` stayed within 0.5 mm
+    (growth from rest)."""
     m = run.metrics()
     if m["diverged"] or m["fault_samples"] or m["command_saturated_samples"]:
         return False
     err = np.linalg.norm(run.ee_true - run.ee_des, axis=1)
     late = run.t >= run.t[-1] - window_s
-    return float(np.max(err[late])) < SETTLE_BAND or decay_ratio(run, window_s) < 1.0
+    decays = float(np.max(err[late])) < SETTLE_BAND or decay_ratio(run, window_s) < 1.0
+    grows = post_motion_growth(run, window_s) > 1.0 + GROWTH_TOLERANCE
+    return decays and not grows and all(r.stable for r in rest)
+
+
+def stability_point(trajectory: Trajectory, config: ClosedLoopConfig,
+                    params: ControllerParameters, seed: int = 0, hold: float = 20.0,
+                    rest_seeds=REST_SEEDS, rest_s: float = REST_DURATION_S) -> dict:
+    """One gain point of the stability map: the motion run (``seed``) and the at-rest checks
+    (``rest_seeds``, ``rest_s`` each, up to the first that fails; an empty tuple leaves them
+    out). ``rest_seeds`` in the row lists the seeds actually run."""
+    cfg = ClosedLoopConfig(emulator=config.emulator, estimator=config.estimator,
+                           controller=params, mode=config.mode, shaper=config.shaper)
+    run = simulate_closed_loop(trajectory, cfg, np.random.default_rng(seed), extra_hold=hold)
+    rest: list[RestCheck] = []
+    for s in rest_seeds:  # the first seed that fails decides: the others are not run
+        rest.append(rest_check(cfg, s, rest_s))
+        if not rest[-1].stable:
+            break
+    m = run.metrics()
+    return {"P": params.P, "D": params.D, "K": params.K,
+            "compensation": params.compensation, "stable": is_stable(run, rest=tuple(rest)),
+            "decay_ratio": decay_ratio(run), "growth_ratio": post_motion_growth(run),
+            "window_maxima_mm": [1e3 * float(w) for w in window_maxima(
+                np.linalg.norm(run.ee_true - run.ee_des, axis=1), run.t,
+                float(run.trajectory.motion_end))],
+            "rest_window_maxima_mm": [list(r.window_maxima_mm) for r in rest],
+            "rest_max_mm": max((r.max_error_mm for r in rest), default=None),
+            "rest_growth_ratio": max((r.growth_ratio for r in rest), default=None),
+            "rest_seeds": [r.seed for r in rest], "rest_s": rest_s if rest else 0.0,
+            "tracking_rms_mm": m["tracking_rms_mm"], "residual_mm": m["residual_mm"],
+            "settling_time_s": m["settling_time_s"],
+            "correction_max_mm": m["correction_max_mm"],
+            "correction_acceleration_max": m["correction_acceleration_max"],
+            "command_saturated_samples": m["command_saturated_samples"]}
 
 
 def stability_map(trajectory: Trajectory, config: ClosedLoopConfig, seed: int = 0,
-                  P_values=STABILITY_P, D_values=STABILITY_D, hold: float = 20.0) -> dict:
-    """The PD gain map of issue 4: for every (P, D), stable or not, tracking_rms_mm,
+                  P_values=STABILITY_P, D_values=STABILITY_D, hold: float = 20.0,
+                  rest_seeds=REST_SEEDS, rest_s: float = REST_DURATION_S,
+                  progress=None) -> dict:
+    """The PD gain map (issues 4 and 10): for every (P, D), stable or not (:func:`is_stable`
+    with the motion run on ``seed`` and the at-rest checks on ``rest_seeds``), tracking_rms_mm,
     residual_mm and the largest corrections, plus the default gains without G_c (the paper:
-    "it destabilizes the system")."""
+    "it destabilizes the system"; no at-rest check there)."""
     rows = []
-
-    def one(params: ControllerParameters) -> dict:
-        cfg = ClosedLoopConfig(emulator=config.emulator, estimator=config.estimator,
-                               controller=params, mode=config.mode, shaper=config.shaper)
-        run = simulate_closed_loop(trajectory, cfg, np.random.default_rng(seed),
-                                   extra_hold=hold)
-        m = run.metrics()
-        return {"P": params.P, "D": params.D, "K": params.K,
-                "compensation": params.compensation, "stable": is_stable(run),
-                "decay_ratio": decay_ratio(run),
-                "tracking_rms_mm": m["tracking_rms_mm"], "residual_mm": m["residual_mm"],
-                "settling_time_s": m["settling_time_s"],
-                "correction_max_mm": m["correction_max_mm"],
-                "correction_acceleration_max": m["correction_acceleration_max"],
-                "command_saturated_samples": m["command_saturated_samples"]}
-
     base = config.controller
     for P in P_values:
         for D in D_values:
-            rows.append(one(replace(base, P=P, D=D, explore=True)))
-    no_gc = one(replace(base, compensation=False))
-    return {"mode": config.mode, "seed": seed, "hold_s": hold, "grid": rows,
-            "without_compensation": no_gc}
+            rows.append(stability_point(trajectory, config,
+                                        replace(base, P=P, D=D, allow_unstable=True), seed,
+                                        hold, rest_seeds, rest_s))
+            if progress is not None:
+                progress(rows[-1])
+    no_gc = stability_point(trajectory, config, replace(base, compensation=False), seed, hold,
+                            (), rest_s)
+    return {"mode": config.mode, "seed": seed, "hold_s": hold, "rest_seeds": list(rest_seeds),
+            "rest_s": rest_s, "grid": rows, "without_compensation": no_gc}
+
+
+def gain_box_points(mode: str) -> list[ControllerParameters]:
+    """The gain points the at-rest check covers for ``mode`` (issue 10): the validated box's
+    corners, edge midpoints and centre in (P, D) at the mode's default K for `paper` and
+    `paper+damping`, plus K at its bounds at the default (P, D) for `paper+damping`; K at
+    its bounds and centre for `damping` (P and D do not act there)."""
+    from estimator_core.controller import D_BOUNDS, K_BOUNDS, P_BOUNDS
+
+    if mode not in ("paper", "damping", "paper+damping"):
+        raise ValueError(f"mode must be paper, damping or paper+damping, got {mode!r}")
+    base = ControllerParameters.for_mode(mode)
+    k_values = (K_BOUNDS[0], 0.5 * (K_BOUNDS[0] + K_BOUNDS[1]), K_BOUNDS[1])
+    if mode == "damping":
+        return [replace(base, K=k) for k in k_values]
+    p_values = (P_BOUNDS[0], 0.5 * (P_BOUNDS[0] + P_BOUNDS[1]), P_BOUNDS[1])
+    d_values = (D_BOUNDS[0], 0.5 * (D_BOUNDS[0] + D_BOUNDS[1]), D_BOUNDS[1])
+    points = [replace(base, P=p, D=d) for p in p_values for d in d_values]
+    if mode == "paper+damping":
+        points += [replace(base, K=k) for k in (K_BOUNDS[0], K_BOUNDS[1])]
+    return points
+
+
+def rest_box_check(mode: str, seeds=REST_SEEDS, duration_s: float = REST_DURATION_S,
+                   points: list[ControllerParameters] | None = None,
+                   config: ClosedLoopConfig | None = None) -> list[dict]:
+    """:func:`rest_check` at every :func:`gain_box_points` point (or ``points``) and seed:
+    one row per point with the largest error over the seeds."""
+    base = ClosedLoopConfig() if config is None else config
+    rows = []
+    for params in (gain_box_points(mode) if points is None else points):
+        cfg = replace(base, controller=params, mode=mode)
+        checks = [rest_check(cfg, s, duration_s) for s in seeds]
+        rows.append({"mode": mode, "P": params.P, "D": params.D, "K": params.K,
+                     "seeds": [c.seed for c in checks], "duration_s": duration_s,
+                     "max_error_mm": max(c.max_error_mm for c in checks),
+                     "growth_ratio": max(c.growth_ratio for c in checks),
+                     "saturated_samples": sum(c.saturated_samples for c in checks),
+                     "stable": all(c.stable for c in checks)})
+    return rows

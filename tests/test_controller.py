@@ -22,6 +22,7 @@ from estimator_core.controller import (
     FLAG_SINGULAR,
     K_BOUNDS,
     P_BOUNDS,
+    PAPER_GAINS,
     Controller,
     ControllerOutput,
     ControllerParameters,
@@ -217,8 +218,7 @@ def test_parameters_accept_the_bounds_and_numpy_numbers(name, bounds):
 
 
 def test_explore_widens_only_P_and_D():
-    if "explore" not in _FLAGS:
-        pytest.skip("ControllerParameters has no explore flag")
+    assert "explore" in _FLAGS, "ControllerParameters has lost its explore flag"
     p = ControllerParameters(P=100.0, D=150.0, explore=True)
     assert (p.P, p.D) == (100.0, 150.0)
     for bad in (dict(P=0.0), dict(D=0.0), dict(P=-1.0), dict(D=1e4), dict(P=math.nan),
@@ -240,7 +240,10 @@ def test_parameters_are_frozen():
 def test_for_mode_defaults():
     assert set(CONTROLLER_MODES) == {"off", "paper", "damping", "paper+damping"}
     paper = ControllerParameters.for_mode("paper")
-    assert (paper.P, paper.D) == (5.0, 20.0)
+    # the paper's P; its D 20 self-excites on this rig (issue 10), so the box's largest D
+    assert (paper.P, paper.D) == (5.0, D_BOUNDS[1]) and D_BOUNDS[1] < 20.0
+    own = ControllerParameters.for_mode("paper", D=20.0, allow_unstable=True)
+    assert (own.P, own.D) == PAPER_GAINS and own.warning is not None
     both = ControllerParameters.for_mode("paper+damping")
     assert (both.P, both.D, both.K) == (10.0, 10.0, 6.0)
     assert ControllerParameters.for_mode("damping").K == 6.0
