@@ -62,23 +62,23 @@ def rest_to_rest(t: ArrayLike, duration: ArrayLike) -> tuple[Array, Array, Array
 
 def _number(owner: str, name: str, value: object) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise TrajectoryError(f"{owner}.{name} must be a real number, got {value!r}")
+        raise TrajectoryError(f"{owner} {name} must be a real number, got {value!r}")
     if not math.isfinite(float(value)):
-        raise TrajectoryError(f"{owner}.{name} must be finite, got {value!r}")
+        raise TrajectoryError(f"{owner} {name} must be finite, got {value!r}")
     return float(value)
 
 
 def _positive(owner: str, name: str, value: object) -> float:
     x = _number(owner, name, value)
     if x <= 0.0:
-        raise TrajectoryError(f"{owner}.{name} must be > 0, got {x!r}")
+        raise TrajectoryError(f"{owner} {name} must be > 0, got {x!r}")
     return x
 
 
 def _non_negative(owner: str, name: str, value: object) -> float:
     x = _number(owner, name, value)
     if x < 0.0:
-        raise TrajectoryError(f"{owner}.{name} must be >= 0 s, got {x!r}")
+        raise TrajectoryError(f"{owner} {name} must be >= 0 s, got {x!r}")
     return x
 
 
@@ -86,15 +86,20 @@ def _points(owner: str, name: str, value: object, single: bool) -> Array:
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as err:
-        raise TrajectoryError(f"{owner}.{name} must be numeric (x, y) in m, got {value!r}") from err
+        raise TrajectoryError(f"{owner} {name} must be numeric (x, y) in m, got {value!r}") from err
     if single and arr.shape != (2,):
-        raise TrajectoryError(f"{owner}.{name} must be a point (x, y) in m, got shape {arr.shape}")
+        raise TrajectoryError(f"{owner} {name} must be a point (x, y) in m, got shape {arr.shape}")
     if not single and (arr.ndim != 2 or arr.shape[1] != 2):
-        raise TrajectoryError(f"{owner}.{name} must be a sequence of (x, y) points in m, "
+        raise TrajectoryError(f"{owner} {name} must be a sequence of (x, y) points in m, "
                               f"got shape {arr.shape}")
     if not np.isfinite(arr).all():
-        raise TrajectoryError(f"{owner}.{name} must be finite, got {value!r}")
+        raise TrajectoryError(f"{owner} {name} must be finite, got {value!r}")
     return arr
+
+
+def _xy(point) -> str:
+    """(x, y) for a message, e.g. ``(0.55, 0.7)``."""
+    return f"({float(point[0]):.4g}, {float(point[1]):.4g})"
 
 
 def _init_timing(obj: object, owner: str) -> None:
@@ -207,16 +212,16 @@ class LineTrajectory(_Timed):
     hold_after: float = 1.0
 
     def __post_init__(self) -> None:
-        owner = "LineTrajectory"
+        owner = "line"
         for name in ("start", "end"):
             pt = _points(owner, name, getattr(self, name), single=True)
             object.__setattr__(self, name, (float(pt[0]), float(pt[1])))
         _init_timing(self, owner)
         length = float(np.hypot(*(self.end_point - self.start_point)))
         if length <= MIN_SEGMENT_LENGTH:
-            raise TrajectoryError(f"{owner} has zero length (start == end == {self.start}); "
-                                  f"start and end must differ by more than "
-                                  f"{MIN_SEGMENT_LENGTH:g} m")
+            raise TrajectoryError(f"a line needs an end point different from its start: "
+                                  f"start and end are both {_xy(self.start)} m (they must be "
+                                  f"more than {MIN_SEGMENT_LENGTH:g} m apart)")
 
     @property
     def start_point(self) -> Array:
@@ -252,7 +257,7 @@ class CircleTrajectory(_Timed):
     hold_after: float = 1.0
 
     def __post_init__(self) -> None:
-        owner = "CircleTrajectory"
+        owner = "circle"
         c = _points(owner, "center", self.center, single=True)
         object.__setattr__(self, "center", (float(c[0]), float(c[1])))
         object.__setattr__(self, "radius", _positive(owner, "radius", self.radius))
@@ -304,18 +309,18 @@ class PointToPointTrajectory(_Timed):
     hold_after: float = 1.0
 
     def __post_init__(self) -> None:
-        owner = "PointToPointTrajectory"
+        owner = "point-to-point motion"
         pts = _points(owner, "waypoints", self.waypoints, single=False)
         if pts.shape[0] < 2:
-            raise TrajectoryError(f"{owner}.waypoints needs at least 2 points, got "
+            raise TrajectoryError(f"a {owner} needs at least 2 waypoints, got "
                                   f"{pts.shape[0]}")
         lengths = np.hypot(*np.diff(pts, axis=0).T)
         short = np.flatnonzero(lengths <= MIN_SEGMENT_LENGTH)
         if short.size:
             i = int(short[0])
-            raise TrajectoryError(f"{owner} segment {i} (waypoint {i} -> {i + 1}, at "
-                                  f"{tuple(pts[i])}) has zero length; consecutive waypoints "
-                                  f"must differ by more than {MIN_SEGMENT_LENGTH:g} m")
+            raise TrajectoryError(f"waypoints {i + 1} and {i + 2} (counting from 1) are the "
+                                  f"same point {_xy(pts[i])} m: consecutive waypoints must "
+                                  f"differ (by more than {MIN_SEGMENT_LENGTH:g} m)")
         object.__setattr__(self, "waypoints", tuple((float(x), float(y)) for x, y in pts))
         _init_timing(self, owner)
 
@@ -355,6 +360,44 @@ class PointToPointTrajectory(_Timed):
         wps = np.array(self.waypoints)
         delta = wps[seg + 1] - wps[seg]
         return wps[seg] + p[:, None] * delta, pd[:, None] * delta, pdd[:, None] * delta
+
+
+@dataclass(frozen=True)
+class HoldTrajectory(_Timed):
+    """Rest at ``point`` [m]: the motion the service holds while idle, and the reference of
+    the at-rest stability check (no motion, so no feedforward: only the feedback acts)."""
+
+    point: tuple[float, float]
+    duration: float = 0.01
+    hold_before: float = 0.0
+    hold_after: float = 0.0
+
+    def __post_init__(self) -> None:
+        pt = np.asarray(self.point, dtype=float)
+        if pt.shape != (2,) or not np.all(np.isfinite(pt)):
+            raise ValueError(f"the point to hold must be two finite numbers (x, y) in m, got "
+                             f"{self.point!r}")
+        object.__setattr__(self, "point", (float(pt[0]), float(pt[1])))
+        if not (math.isfinite(self.duration) and self.duration > 0):
+            raise ValueError("a hold's duration must be > 0 s")
+
+    @property
+    def start_point(self) -> np.ndarray:
+        return np.array(self.point)
+
+    @property
+    def end_point(self) -> np.ndarray:
+        return np.array(self.point)
+
+    def path_point(self, p) -> np.ndarray:
+        q = np.asarray(p, dtype=float)
+        pts = np.broadcast_to(self.start_point, (*q.shape, 2))
+        return np.array(pts)
+
+    def _geometry(self, seg, p, pd, pdd):
+        n = np.shape(p)[0]
+        return (np.broadcast_to(self.start_point, (n, 2)).copy(), np.zeros((n, 2)),
+                np.zeros((n, 2)))
 
 
 def default_line() -> LineTrajectory:

@@ -9,11 +9,12 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
 from estimator_core.controller import (
     CONTROLLER_MODES,
     D_BOUNDS,
+    EXPLORE_BOUNDS,
     K_BOUNDS,
     P_BOUNDS,
     RETURN_BOUNDS_HZ,
@@ -112,11 +113,24 @@ class StopRequest(Request):
 # ----------------------------------------------------------------------------- tuning
 
 
-class GainsUpdate(Request):
-    """Any subset of the controller's tunable values; the others keep theirs."""
+def _gain_outside_box(bounds: tuple[float, float], unit: str, what: str) -> Any:
+    lo, hi = bounds
+    return Field(default=None, strict=True, allow_inf_nan=False, gt=EXPLORE_BOUNDS[0],
+                 le=EXPLORE_BOUNDS[1],
+                 description=f"{what}, in the validated (stable) box [{lo:g}, {hi:g}] {unit}; "
+                             f"up to {EXPLORE_BOUNDS[1]:g} {unit} with allow_unstable")
 
-    P: float | None = _bounded(P_BOUNDS, "1/s^2", "PD stiffness gain")
-    D: float | None = _bounded(D_BOUNDS, "1/s", "PD damping gain")
+
+class GainsUpdate(Request):
+    """Any subset of the controller's tunable values; the others keep theirs. P and D outside
+    the validated box are refused unless ``allow_unstable`` is true (then logged as an event
+    and shown as a warning in the state)."""
+
+    allow_unstable: Flag | None = Field(
+        default=None, description="accept P, D outside the validated (stable) box, up to "
+                                  f"{EXPLORE_BOUNDS[1]:g}; default false")
+    P: float | None = _gain_outside_box(P_BOUNDS, "1/s^2", "PD stiffness gain")
+    D: float | None = _gain_outside_box(D_BOUNDS, "1/s", "PD damping gain")
     K: float | None = _bounded(K_BOUNDS, "1/s", "modal damping gain")
     velocity_error_hz: float | None = _bounded(CORNER_BOUNDS_HZ, "Hz",
                                                "high-pass corner of the velocity error")
@@ -127,11 +141,25 @@ class GainsUpdate(Request):
     return_frequency_hz: float | None = _bounded(RETURN_BOUNDS_HZ, "Hz",
                                                  "return-to-zero frequency when switched off")
 
+    @field_validator("P", "D")
+    @classmethod
+    def _inside_the_box(cls, value: float | None, info: ValidationInfo) -> float | None:
+        if value is None or info.data.get("allow_unstable"):
+            return value
+        lo, hi = P_BOUNDS if info.field_name == "P" else D_BOUNDS
+        unit = "1/s^2" if info.field_name == "P" else "1/s"
+        if not lo <= value <= hi:
+            raise ValueError(f"{value:g} is outside the validated (stable) box [{lo:g}, "
+                             f"{hi:g}] {unit} (stability map, README); send "
+                             f'"allow_unstable": true to use it anyway')
+        return value
+
 
 class ControllerUpdate(Request):
     enabled: Flag
     mode: ControllerMode | None = Field(  # type: ignore[valid-type]
-        default=None, description=f"one of {', '.join(CONTROLLER_MODES)}; default: unchanged")
+        default=None, description=f"one of {', '.join(CONTROLLER_MODES)}; default: unchanged "
+                                  f"(the service starts in paper+damping, switched off)")
 
 
 class EstimatorUpdate(Request):
@@ -185,6 +213,10 @@ class GainsReply(Reply):
     acceleration_hz: float | None = None
     gauge_hz: float | None = None
     return_frequency_hz: float | None = None
+    allow_unstable: bool = Field(default=False, description="P, D lie outside the validated "
+                                                            "box, accepted explicitly")
+    warning: str | None = Field(default=None, description="why the gains in effect may be "
+                                                          "unstable (null inside the box)")
 
 
 class AppliedGainsReply(GainsReply):
@@ -203,6 +235,10 @@ class StateReply(Reply):
     gains: dict[str, Any] | None = None
     estimator: dict[str, Any] | None = None
     loop: dict[str, Any] = Field(description="loop statistics (rtf, lateness, overruns, ...)")
+    view: dict[str, Any] | None = Field(
+        default=None, description="the 3D view's deflection exaggeration: exaggeration (the "
+                                  "factor drawn), exaggeration_auto (chosen automatically or "
+                                  "set by a user); null without a 3D view")
 
 
 class HealthReply(Reply):
@@ -225,6 +261,22 @@ class ConfigReply(Reply):
     channels: list[str]
     sample_rate_hz: float
     loop: LoopConfig
+    gain_bounds: dict[str, Any] | None = Field(
+        default=None, description="per tunable gain: [lo, hi] and unit of the validated box; "
+                                  "allow_unstable_max: the limit of P and D with "
+                                  "allow_unstable")
+
+
+def gain_bounds() -> dict[str, Any]:
+    """The bounds of every tunable gain, from estimator_core.controller (one source)."""
+    return {"P": {"range": list(P_BOUNDS), "unit": "1/s^2"},
+            "D": {"range": list(D_BOUNDS), "unit": "1/s"},
+            "K": {"range": list(K_BOUNDS), "unit": "1/s"},
+            "velocity_error_hz": {"range": list(CORNER_BOUNDS_HZ), "unit": "Hz"},
+            "acceleration_hz": {"range": list(CORNER_BOUNDS_HZ), "unit": "Hz"},
+            "gauge_hz": {"range": list(CORNER_BOUNDS_HZ), "unit": "Hz"},
+            "return_frequency_hz": {"range": list(RETURN_BOUNDS_HZ), "unit": "Hz"},
+            "allow_unstable_max": EXPLORE_BOUNDS[1]}
 
 
 class ErrorBody(BaseModel):

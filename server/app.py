@@ -50,6 +50,7 @@ from server.api_models import (
     TrajectoryReply,
     TrajectoryRequest,
     allowed_fields,
+    gain_bounds,
     given_fields,
 )
 from server.jsonable import jsonable as _jsonable
@@ -59,7 +60,7 @@ log = logging.getLogger("flexrig.server")
 
 WEB_DIR = Path(__file__).resolve().parent.parent / "web"
 MAX_HEARTBEAT_AGE_S = 0.100
-DEFAULT_MODE = "paper+damping"  # the controller mode whose gains the service starts with
+DEFAULT_MODE = "paper+damping"  # the controller mode the service starts in (switched off)
 COMMAND_TIMEOUT_S = 5.0
 START_TIMEOUT_S = 900.0  # a cold numba cache compiles in the loop process (1-2 min)
 REPLY_STATUS = {"invalid": (422, "rejected"), "conflict": (409, "conflict"),
@@ -111,11 +112,12 @@ class Runtime:
         from server.loop_process import LoopProcess
 
         if self.process is None:
-            # controller off at start, tuned for the mode the dashboard offers first
-            # (paper+damping: P 10, D 10, K 6; the paper's D 20 is too noisy, README)
+            # in mode paper+damping (its gains: P 10, D 10, K 6), switched off: switching it
+            # on without naming a mode uses that mode
             config = ClosedLoopConfig(controller=ControllerParameters.for_mode(DEFAULT_MODE))
             self.process = LoopProcess(config, seed=self.settings.seed,
-                                       speed=self.settings.speed, ee_start=HOME_POSE)
+                                       speed=self.settings.speed, ee_start=HOME_POSE,
+                                       controller_mode=DEFAULT_MODE)
         self.config = self.process.settings.config or ClosedLoopConfig()
         self.planning = planning
         self.planner = planning.TrajectoryPlanner(self.config)
@@ -290,7 +292,9 @@ def _add_api_routes(app: FastAPI, runtime: Runtime, authorized: Callable) -> Non
         """Sample index, time, mode (idle/running/fault), trajectory and queue, controller,
         gains, estimator health and the loop statistics."""
         reply = await loop_command(runtime, "get_state")
-        return _jsonable({**reply["result"], "loop": _client(runtime).stats()})
+        view = runtime.viser
+        return _jsonable({**reply["result"], "loop": _client(runtime).stats(),
+                          "view": None if view is None else view.exaggeration_state()})
 
     @app.get("/api/gains", response_model=GainsReply, tags=["controller"])
     async def get_gains() -> dict:
@@ -305,7 +309,8 @@ def _add_api_routes(app: FastAPI, runtime: Runtime, authorized: Callable) -> Non
 
     @app.post("/api/controller", response_model=AppliedReply, tags=["controller"], **mutating)
     async def set_controller(body: ControllerUpdate) -> dict:
-        """Switch the end-effector controller on or off (optionally change its mode)."""
+        """Switch the end-effector controller on or off (optionally change its mode; without
+        one the current mode is kept: the service starts in paper+damping, switched off)."""
         reply = await loop_command(runtime, "set_controller", **given_fields(body))
         return applied(reply)
 
@@ -351,7 +356,7 @@ def _add_api_routes(app: FastAPI, runtime: Runtime, authorized: Callable) -> Non
                 else {"speed": runtime.settings.speed, "batch": BATCH, "period_s": PERIOD_S})
         return {"viser_port": runtime.viser_port, "token_required": settings.token_required,
                 "channels": list(TELEMETRY_CHANNELS), "sample_rate_hz": SAMPLE_RATE_HZ,
-                "loop": loop}
+                "loop": loop, "gain_bounds": gain_bounds()}
 
     @app.api_route("/api/{path:path}", methods=["GET", "POST", "PUT", "DELETE", "PATCH"],
                    include_in_schema=False)
@@ -547,7 +552,18 @@ def _field_error(error: dict, request: Request) -> dict:
         return {"field": field or "type", "message": _tag_message(kind, given)}
     if kind == "model_attributes_type" or kind == "dict_type":
         return {"field": field, "message": "expected a JSON object"}
-    return {"field": field, "message": f"{msg}, got {_short(given)}"}
+    if kind == "value_error":  # a validator's own message (it names the value)
+        return {"field": field, "message": msg.removeprefix("Value error, ")}
+    allowed = ""
+    if kind in _NUMBER_ERRORS and tag is None and len(loc) == 1:  # a top-level number: what
+        info = getattr(_body_model(request), "model_fields", {}).get(loc[0])  # it is, its range
+        if info is not None and info.description:
+            allowed = f" ({field}: {info.description})"
+    return {"field": field, "message": f"{msg}, got {_short(given)}{allowed}"}
+
+
+_NUMBER_ERRORS = {"greater_than", "greater_than_equal", "less_than", "less_than_equal",
+                  "float_type", "float_parsing", "finite_number"}
 
 
 def _path(loc: list) -> str:

@@ -56,7 +56,7 @@ import numpy as np
 
 from estimator_core.controller import CONTROLLER_MODES, FLAG_NONFINITE, FLAG_SATURATED
 from estimator_core.params import HOME_POSE, ParameterError
-from estimator_core.trajectories import _Timed
+from estimator_core.trajectories import HoldTrajectory  # noqa: F401 (re-exported)
 from server.telemetry import (
     CHANNEL_INDEX,
     LOOP_MODES,
@@ -99,43 +99,6 @@ class CommandError(ValueError):
     """A command that cannot be applied in the loop's current state."""
 
 
-@dataclass(frozen=True)
-class HoldTrajectory(_Timed):
-    """Rest at ``point`` [m] (the motion the loop holds while idle)."""
-
-    point: tuple[float, float]
-    duration: float = 0.01
-    hold_before: float = 0.0
-    hold_after: float = 0.0
-
-    def __post_init__(self) -> None:
-        pt = np.asarray(self.point, dtype=float)
-        if pt.shape != (2,) or not np.all(np.isfinite(pt)):
-            raise ValueError(f"HoldTrajectory point must be two finite numbers, got "
-                             f"{self.point!r}")
-        object.__setattr__(self, "point", (float(pt[0]), float(pt[1])))
-        if not (math.isfinite(self.duration) and self.duration > 0):
-            raise ValueError("HoldTrajectory duration must be > 0")
-
-    @property
-    def start_point(self) -> np.ndarray:
-        return np.array(self.point)
-
-    @property
-    def end_point(self) -> np.ndarray:
-        return np.array(self.point)
-
-    def path_point(self, p) -> np.ndarray:
-        q = np.asarray(p, dtype=float)
-        pts = np.broadcast_to(self.start_point, (*q.shape, 2))
-        return np.array(pts)
-
-    def _geometry(self, seg, p, pd, pdd):
-        n = np.shape(p)[0]
-        return (np.broadcast_to(self.start_point, (n, 2)).copy(), np.zeros((n, 2)),
-                np.zeros((n, 2)))
-
-
 # ----------------------------------------------------------------------------- loop core
 
 
@@ -161,12 +124,15 @@ class LoopCore:
     motions run back to back, the next one committed at the exact sample the previous ends."""
 
     def __init__(self, config=None, seed: int = 0, ee_start: tuple[float, float] = HOME_POSE,
-                 writer: RingWriter | None = None, batch: int = BATCH):
+                 writer: RingWriter | None = None, batch: int = BATCH,
+                 controller_mode: str | None = None):
         from rig_emulator.closedloop import ClosedLoop, ClosedLoopConfig  # numba lives here
 
         config = ClosedLoopConfig() if config is None else config
         self.config = config
         self.loop = ClosedLoop(config, np.random.default_rng(seed), tuple(ee_start))
+        if controller_mode is not None:  # start in this mode, switched off (a toggle without
+            self.loop.set_controller(False, _start_mode(controller_mode))  # a mode uses it)
         self.T = float(self.loop.rig.T)
         self.writer = writer
         self.k = 0  # next sample index (= samples done)
@@ -375,24 +341,37 @@ class LoopCore:
         hp = p.highpass
         return {"P": p.P, "D": p.D, "K": p.K, "velocity_error_hz": hp.velocity_error_hz,
                 "acceleration_hz": hp.acceleration_hz, "gauge_hz": hp.gauge_hz,
-                "return_frequency_hz": p.return_frequency_hz}
+                "return_frequency_hz": p.return_frequency_hz,
+                "allow_unstable": bool(p.allow_unstable), "warning": p.warning}
 
     def _get_gains(self) -> dict:
         return self._gains()
 
-    def _set_gains(self, **changes) -> dict:
+    def _set_gains(self, allow_unstable: bool | None = None, **changes) -> dict:
+        """Any subset of GAIN_NAMES. P, D outside the validated box need ``allow_unstable``
+        (it stays in effect for later changes of the other gains while P, D are unchanged);
+        accepting them is an event and a warning in the state."""
         unknown = set(changes) - set(GAIN_NAMES)
         if unknown:
             raise ValueError(f"unknown gain(s) {sorted(unknown)}; allowed: {list(GAIN_NAMES)}")
+        if allow_unstable is not None and not isinstance(allow_unstable, bool):
+            raise ValueError(f"allow_unstable must be true or false, got {allow_unstable!r}")
         for name, v in changes.items():
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
                 raise ValueError(f"{name} must be a finite number, got {v!r}")
         cur = self.loop.params
         hp_changes = {k: float(v) for k, v in changes.items() if k in _HIGHPASS_GAINS}
         top = {k: float(v) for k, v in changes.items() if k not in _HIGHPASS_GAINS}
+        if allow_unstable is None:
+            allow_unstable = cur.allow_unstable and not ({"P", "D"} & set(changes))
         params = dataclasses.replace(cur, highpass=dataclasses.replace(cur.highpass,
-                                                                       **hp_changes), **top)
+                                                                       **hp_changes),
+                                     allow_unstable=allow_unstable, explore=False, **top)
+        if params.within_box and params.allow_unstable:
+            params = dataclasses.replace(params, allow_unstable=False)  # nothing to allow
         self.loop.set_parameters(params)  # validated (bounds) before anything changes
+        if params.warning is not None:
+            self._event("unstable_gains", P=params.P, D=params.D, message=params.warning)
         return self._gains()
 
     def _set_controller(self, enabled: bool, mode: str | None = None) -> dict:
@@ -534,7 +513,9 @@ class LoopCore:
                 "queue": [_public(s) for _, s in self.queue],
                 "commanded_pose": list(self.commanded_pose), "tail_pose": list(self.tail_pose),
                 "controller": {"enabled": self.loop.enabled, "mode": self.loop.mode,
-                               "flags_latched": self.flags_latched},
+                               "flags_latched": self.flags_latched,
+                               "allow_unstable": bool(self.loop.params.allow_unstable),
+                               "warning": self.loop.params.warning},
                 "gains": self._gains(),
                 "estimator": {"tuning": self._estimator_values(),
                               "counters": {n: int(v) for n, v in zip(names, est.counts,
@@ -542,6 +523,14 @@ class LoopCore:
                 "fault": self.fault, "fault_samples": self.fault_samples,
                 "saturated_samples": self.saturated_samples, "halted": self.halted,
                 "error": self.error}
+
+
+def _start_mode(mode) -> str:
+    """A controller mode to start in (switched off), validated."""
+    if mode not in CONTROLLER_MODES:
+        raise ValueError(f"controller_mode must be one of {list(CONTROLLER_MODES)}, got "
+                         f"{mode!r}")
+    return mode
 
 
 def _public(summary: dict) -> dict:
@@ -584,8 +573,11 @@ class LoopSettings:
     period_s: float = PERIOD_S
     max_catchup: int = MAX_CATCHUP
     realtime: bool = True  # raise the loop's scheduling priority (see raise_priority)
+    controller_mode: str | None = None  # start in this mode, switched off (None: the config's)
 
     def __post_init__(self) -> None:
+        if self.controller_mode is not None:
+            _start_mode(self.controller_mode)
         if not (isinstance(self.speed, (int, float)) and math.isfinite(self.speed)
                 and 0.01 <= self.speed <= 100.0):
             raise ValueError(f"speed must be in [0.01, 100], got {self.speed!r}")
@@ -744,7 +736,7 @@ def _child_main(settings: LoopSettings, ring_name: str, stats_name: str, cmd_q,
     try:
         state("starting")
         core = LoopCore(settings.config, settings.seed, settings.ee_start, ring.writer(),
-                        settings.batch)
+                        settings.batch, controller_mode=settings.controller_mode)
         state("warming_up")
         t0 = time.perf_counter()
         core.step(settings.batch)  # compiles (or loads) the numba kernels; real rest samples
@@ -895,9 +887,11 @@ class LoopProcess:
                  ee_start: tuple[float, float] = HOME_POSE, speed: float = 1.0,
                  batch: int = BATCH, period_s: float = PERIOD_S,
                  max_catchup: int = MAX_CATCHUP, ring_seconds: float = 30.0,
-                 start_method: str = START_METHOD, realtime: bool = True):
+                 start_method: str = START_METHOD, realtime: bool = True,
+                 controller_mode: str | None = None):
         self.settings = LoopSettings(config, seed, tuple(ee_start), float(speed), batch,
-                                     period_s, max_catchup, bool(realtime))
+                                     period_s, max_catchup, bool(realtime),
+                                     controller_mode=controller_mode)
         if not (math.isfinite(ring_seconds) and ring_seconds >= 2.0):
             raise ValueError(f"ring_seconds must be >= 2, got {ring_seconds!r}")
         if start_method not in ("spawn", "forkserver"):

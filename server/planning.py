@@ -24,6 +24,7 @@ from estimator_core.kinematics import KinematicsError, inverse_kinematics
 from estimator_core.params import HOME_POSE, ParameterError
 from estimator_core.shaping import SHAPER_KINDS
 from estimator_core.trajectories import (
+    MIN_SEGMENT_LENGTH,
     CircleTrajectory,
     LineTrajectory,
     PointToPointTrajectory,
@@ -102,6 +103,14 @@ def _number(value: Any, name: str, *, positive: bool = False, unit: str = "s") -
     return v
 
 
+def pose_text(p) -> str:
+    """``(0.55, 0.70)``: the fewest decimals (2 to 4) that show the pose to 0.1 mm."""
+    for digits in (2, 3, 4):
+        if all(abs(round(float(v), digits) - float(v)) < 0.5 * POSE_TOLERANCE_M for v in p):
+            break
+    return f"({float(p[0]):.{digits}f}, {float(p[1]):.{digits}f})"
+
+
 def _distance(a, b) -> float:
     return float(math.hypot(a[0] - b[0], a[1] - b[1]))
 
@@ -144,7 +153,12 @@ class TrajectoryPlanner:
                     else tuple(tail_pose)
                 if _distance(start, tail_pose) <= POSE_TOLERANCE_M:
                     start = tuple(tail_pose)  # within tolerance: no step in the command
-                traj = LineTrajectory(start=start, end=_point(spec["end"], "end"),
+                end = _point(spec["end"], "end")
+                if start == tuple(tail_pose) and _distance(start, end) <= MIN_SEGMENT_LENGTH:
+                    raise TrajectoryRejected(
+                        f"the rig is already at {pose_text(tail_pose)} m: a line needs an end "
+                        f"point different from its start (send another \"end\")")
+                traj = LineTrajectory(start=start, end=end,
                                       duration=duration, hold_before=hold, hold_after=hold)
             elif kind == "circle":
                 center = _point(spec["center"], "center")

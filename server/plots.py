@@ -10,8 +10,21 @@ from server.evaluation import MIDDLE_GAUGE, EstimatedRun
 
 
 def plot_estimation(estimated: EstimatedRun, path: str | Path) -> Path:
-    """Curvature at the middle gauge (measured, estimated, true; whole run and the motion),
-    the estimated and true end-effector tracking error norm, and the paths."""
+    """:func:`estimation_figure` as a PNG file."""
+    import matplotlib.pyplot as plt
+
+    fig = estimation_figure(estimated)
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def estimation_figure(estimated: EstimatedRun):
+    """The paper's Fig. 4 and 5 analogues as one matplotlib figure: curvature at the middle
+    gauge (measured, estimated, true) over the tracking scenario (4b) and in the starting
+    phase (4a), the estimated and true end-effector tracking error norm (5a) and the paths
+    (5b, equal axes)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -29,7 +42,9 @@ def plot_estimation(estimated: EstimatedRun, path: str | Path) -> Path:
     a.plot(t, run.kappa_meas[:, g], lw=0.5, color="0.6", label="measured")
     a.plot(t, run.kappa_true[:, g], lw=1.0, color="k", label="true")
     a.plot(t, k_est, lw=1.0, color="C3", label="estimated")
-    a.set(xlabel="t [s]", ylabel=r"$\kappa_2$ [1/m]", title="curvature, middle gauge (Fig. 4)")
+    at = rf"$\ell$ = {run.config.rig.gauge_positions[g]:.2f} m"
+    a.set(xlabel="t [s]", ylabel=r"$\kappa_2$ [1/m]",
+          title=f"curvature at the middle gauge ({at}), tracking (Fig. 4b)")
     a.legend(loc="best")
     a = ax[0, 1]
     tr = estimated.run.trajectory
@@ -38,7 +53,7 @@ def plot_estimation(estimated: EstimatedRun, path: str | Path) -> Path:
     a.plot(t[sel], run.kappa_true[sel, g], lw=1.0, color="k", label="true")
     a.plot(t[sel], k_est[sel], lw=1.0, color="C3", label="estimated")
     a.set(xlabel="t [s]", ylabel=r"$\kappa_2$ [1/m]", ylim=(-0.008, 0.008),
-          title="starting phase: zero offset and outliers (Fig. 4a)")
+          title="middle gauge, starting phase: offset, outliers (Fig. 4a)")
     a = ax[1, 0]
     a.plot(t, err_true, color="k", label="true (emulator)")
     a.plot(t, err_est, color="C3", ls="--", label="estimated")
@@ -50,12 +65,10 @@ def plot_estimation(estimated: EstimatedRun, path: str | Path) -> Path:
     a.plot(run.ee_des[:, 0], run.ee_des[:, 1], color="0.5", label="desired")
     a.plot(run.ee_true[:, 0], run.ee_true[:, 1], color="k", label="true")
     a.plot(ee_est[:, 0], ee_est[:, 1], color="C3", ls="--", label="estimated")
-    a.set(xlabel="x [m]", ylabel="y [m]", title="paths (Fig. 5b)", aspect="equal")
+    a.set(xlabel="x [m]", ylabel="y [m]", title="paths (Fig. 5b)")
+    a.set_aspect("equal", adjustable="datalim")  # 1 mm is 1 mm both ways, the panel keeps its size
     a.legend(loc="best")
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return fig
 
 
 def plot_controller_comparison(off, on, path: str | Path, window_s: float = 6.0) -> Path:

@@ -13,9 +13,18 @@ Telemetry channels used: s1/s2/alpha1/alpha2 and qe_1..n of ``_est`` and ``_true
 the model's are NaN there and not read), ee_des/ee_est/ee_true x, y. A pose with a non-finite
 entry hides its links until a finite one arrives.
 
-The scene is in the rig's x-y plane (y up, z = 0), metres. GUI (viser panel): deformation
-exaggeration (x1 = true scale ... x100; the drawn deflection is scaled, so with the clamped
-family the exaggerated joint leaves the short link's end), show truth, show trails.
+The scene is in the rig's x-y plane (y up, z = 0), metres; the initial camera frames the whole
+mechanism (rails, sleds, both links over the reachable workspace, :func:`camera_framing`).
+GUI (viser panel, folded at start so that it does not cover the view): deformation
+exaggeration, show truth, show trails. The exaggeration (x1 = true scale ... x100; the drawn
+deflection is scaled, so with the clamped family the exaggerated joint leaves the short link's
+end) is automatic by default (:func:`auto_exaggeration`: the largest deflection of the last
+``AUTO_WINDOW_S`` seconds drawn as ~10 % of the link length, with hysteresis); moving the
+slider (or :meth:`ViserView.set_exaggeration`) sets it by hand until "Auto deformation" is
+ticked again. The factor in effect is written in the scene (a label under the rails), on the
+slider, and in :meth:`ViserView.exaggeration_state` (``GET /api/state`` -> ``view``). The
+viser client's own browser notice about software WebGL rendering is removed for every client
+(the dashboard explains that case itself), so nothing covers the view.
 
 viser is imported lazily (in :meth:`ViserView.start`), so importing this module is cheap.
 
@@ -60,6 +69,11 @@ DEFAULT_TRAIL_S = 3.0  # s of rig time per trail
 TRAIL_RANGE = (0.0, 60.0)
 DEFAULT_TRAIL_HZ = 50.0  # trail points per second of rig time
 EXAGGERATION_RANGE = (1.0, 100.0)
+AUTO_TARGET = 0.10  # automatic exaggeration: the largest deflection drawn as 10 % of L ...
+AUTO_BAND = (0.05, 0.20)  # ... and kept while it stays drawn within 5-20 % of L (hysteresis)
+AUTO_WINDOW_S = 3.0  # s of rig time over which the largest deflection is taken
+CAMERA_ASPECT = 1.3  # width / height the initial camera frames the mechanism for
+VISER_NOTICES = ("webgl-software-rendering",)  # ids of the viser client's own notices
 READ_HZ = 500.0  # ring rows read (decimated): the newest drawn row is <= 2 ms old
 STATS_WINDOW_S = 2.0  # achieved rate over the last 2 s of ticks
 DURATION_WINDOW = 500  # per-update times kept for the statistics
@@ -80,7 +94,7 @@ NODE_NAMES: tuple[str, ...] = (
     f"{ROOT}/markers/ee_des", f"{ROOT}/markers/ee_est",
     f"{ROOT}/trails/ee_des", f"{ROOT}/trails/ee_est",
     TRUTH, f"{TRUTH}/sled_1", f"{TRUTH}/sled_2", f"{TRUTH}/short_link", f"{TRUTH}/long_link",
-    f"{TRUTH}/ee_true", f"{TRUTH}/trail_ee_true",
+    f"{TRUTH}/ee_true", f"{TRUTH}/trail_ee_true", f"{ROOT}/label",
 )
 
 _MARKERS = ("ee_des", "ee_est", "ee_true")
@@ -179,6 +193,65 @@ def _check_number(name: str, value, lo: float, hi: float) -> float:
     return v
 
 
+def _two_significant(x: float) -> float:
+    if x <= 0:
+        return x
+    digits = 1 - int(math.floor(math.log10(x)))
+    return round(x, digits)
+
+
+def auto_exaggeration(current: float | None, max_deflection: float, length: float, *,
+                      target: float = AUTO_TARGET, band: tuple[float, float] = AUTO_BAND,
+                      limits: tuple[float, float] = EXAGGERATION_RANGE) -> float:
+    """The deflection factor to draw with, chosen automatically (pure).
+
+    ``max_deflection`` [m]: the largest |w| of the long link over the last seconds; ``length``
+    [m]: the link length L. The factor draws that deflection as ``target`` x L, rounded to two
+    significant digits and clamped to ``limits``. Hysteresis: ``current`` (the factor drawn
+    now; None: none yet) is kept while ``current * max_deflection`` stays within ``band`` x L,
+    so a deflection that wanders about does not make the drawing flicker; at a limit the factor
+    stays there. A non-finite or negative ``max_deflection`` keeps ``current`` (the lower limit
+    without one); zero deflection draws at the upper limit."""
+    lo, hi = limits
+    if not (0.0 < target and 0.0 <= band[0] < target < band[1] and 1.0 <= lo <= hi
+            and length > 0):
+        raise ValueError(f"need 0 <= band[0] < target < band[1], 1 <= lo <= hi and length > 0, "
+                         f"got target {target!r}, band {band!r}, limits {limits!r}, length "
+                         f"{length!r}")
+    if current is not None and not (math.isfinite(current) and lo <= current <= hi):
+        current = None
+    if not (math.isfinite(max_deflection) and max_deflection >= 0.0):
+        return lo if current is None else current
+    if current is not None:
+        drawn = current * max_deflection / length
+        if band[0] <= drawn <= band[1]:
+            return current
+        if (drawn < band[0] and current >= hi) or (drawn > band[1] and current <= lo):
+            return current  # already at the limit the wanted factor lies beyond
+    if max_deflection == 0.0:
+        return hi
+    return float(min(max(_two_significant(target * length / max_deflection), lo), hi))
+
+
+def camera_framing(rig, fov: float, aspect: float = CAMERA_ASPECT,
+                   margin: float = 0.05) -> tuple[tuple[float, float, float],
+                                                  tuple[float, float, float]]:
+    """Initial camera (position, look_at) looking along -z at the whole mechanism: both rails
+    with their sleds over the full stroke and the links over the reachable workspace (the
+    end-effector at most l_2 L / l_J above the rails). ``fov``: vertical field of view [rad];
+    ``aspect``: the width / height the view is framed for."""
+    if not (0.0 < fov < math.pi and aspect > 0 and margin >= 0):
+        raise ValueError(f"need 0 < fov < pi, aspect > 0, margin >= 0; got {fov!r}, "
+                         f"{aspect!r}, {margin!r}")
+    sled = 0.03  # half a sled
+    x0, x1 = rig.x_10 - rig.stroke - sled, rig.x_20 + rig.stroke + sled
+    y0, y1 = -0.08, min(rig.L, rig.l_2 * rig.L / rig.l_J) + 0.05  # label below, tip above
+    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+    t = math.tan(0.5 * fov)
+    dist = (1.0 + margin) * max(0.5 * (y1 - y0) / t, 0.5 * (x1 - x0) / (t * aspect))
+    return (cx, cy, dist), (cx, cy, 0.0)
+
+
 class ViserView:
     """The live 3D view (see the module docstring).
 
@@ -187,7 +260,9 @@ class ViserView:
     ``estimator.dae`` fields are read). ``host``/``port``: where viser listens (``port=0``: any
     free port). ``rate_hz``: scene updates per second, in [1, 60]. ``trail_s``: seconds of rig
     time each end-effector trail keeps (0: no trails), sampled at ``trail_hz``.
-    ``exaggeration`` (1..100) and ``show_truth`` / ``show_trails``: the GUI's initial values.
+    ``exaggeration``: None (default) chooses the deflection factor automatically
+    (:func:`auto_exaggeration`); a number in [1, 100] starts with that factor set by hand.
+    ``show_truth`` / ``show_trails``: the GUI's initial values.
     ``truth_basis`` / ``estimator_basis``: prebuilt ModalBasis objects (else built from config).
 
     :meth:`start` (raises :class:`PortUnavailableError` when the port is not usable),
@@ -197,7 +272,8 @@ class ViserView:
     def __init__(self, client, config, *, host: str, port: int,
                  rate_hz: float = DEFAULT_RATE_HZ, trail_s: float = DEFAULT_TRAIL_S,
                  trail_hz: float = DEFAULT_TRAIL_HZ, n_points: int = 101,
-                 exaggeration: float = 1.0, show_truth: bool = True, show_trails: bool = True,
+                 exaggeration: float | None = None, show_truth: bool = True,
+                 show_trails: bool = True,
                  label: str = "flexrig", truth_basis=None, estimator_basis=None):
         if not hasattr(client, "reader"):
             raise TypeError("client must have a reader(start=...) method (a LoopClient)")
@@ -210,7 +286,15 @@ class ViserView:
         self.rate_hz = _check_number("rate_hz", rate_hz, *RATE_RANGE)
         self.trail_s = _check_number("trail_s", trail_s, *TRAIL_RANGE)
         self.trail_hz = _check_number("trail_hz", trail_hz, 1.0, 1000.0)
-        self._exaggeration0 = _check_number("exaggeration", exaggeration, *EXAGGERATION_RANGE)
+        self._auto = exaggeration is None  # the factor is chosen automatically
+        self._manual = (1.0 if exaggeration is None
+                        else _check_number("exaggeration", exaggeration, *EXAGGERATION_RANGE))
+        self._factor = self._manual  # the factor drawn now
+        self._factor_auto: float | None = None  # the last automatic choice (hysteresis)
+        self._slider_shown = self._factor  # what the view last wrote into its GUI
+        self._auto_shown = self._auto
+        self._label_shown: str | None = None
+        self._defl: collections.deque[tuple[float, float]] = collections.deque()
         for name in ("s1_est", "s2_est", "alpha1_est", "alpha2_est", "qe_est_1", "s1_true",
                      "s2_true", "alpha1_true", "alpha2_true", "qe_true_1", "ee_des_x",
                      "ee_est_x", "ee_true_x", "k"):
@@ -363,11 +447,30 @@ class ViserView:
 
     # ------------------------------------------------------------------------- controls
     def set_exaggeration(self, value: float) -> None:
-        """Deformation exaggeration in [1, 100] (1 = true scale); also moves the GUI slider."""
+        """Set the deformation exaggeration by hand, in [1, 100] (1 = true scale): it stays
+        until :meth:`set_exaggeration_auto` (or the GUI's Auto box) turns automatic again;
+        also moves the GUI slider."""
         v = _check_number("exaggeration", value, *EXAGGERATION_RANGE)
-        if "exaggeration" in self._gui:
-            self._gui["exaggeration"].value = v
-        self._exaggeration0 = v
+        with self._lock:
+            self._auto, self._manual, self._factor = False, v, v
+        self._show_exaggeration()
+
+    def set_exaggeration_auto(self, auto: bool = True) -> None:
+        """Choose the exaggeration automatically again (True), or keep the current factor as a
+        manual setting (False)."""
+        with self._lock:
+            if auto and not self._auto:
+                self._factor_auto = None  # choose afresh
+            if not auto and self._auto:
+                self._manual = self._factor
+            self._auto = bool(auto)
+        self._choose_exaggeration()
+        self._show_exaggeration()
+
+    def exaggeration_state(self) -> dict[str, Any]:
+        """The deflection factor drawn now and whether it is chosen automatically."""
+        with self._lock:
+            return {"exaggeration": float(self._factor), "exaggeration_auto": bool(self._auto)}
 
     def set_show_truth(self, show: bool) -> None:
         if "show_truth" in self._gui:
@@ -381,15 +484,87 @@ class ViserView:
 
     def _controls(self) -> tuple[float, bool, bool]:
         g = self._gui
+        with self._lock:
+            ex = float(self._factor)
         if not g:
-            return self._exaggeration0, self._show_truth0, self._show_trails0
-        try:
-            ex = float(g["exaggeration"].value)
-            ex = ex if math.isfinite(ex) else 1.0
-            ex = min(max(ex, EXAGGERATION_RANGE[0]), EXAGGERATION_RANGE[1])
-        except (TypeError, ValueError):
-            ex = 1.0
+            return ex, self._show_truth0, self._show_trails0
         return ex, bool(g["show_truth"].value), bool(g["show_trails"].value)
+
+    # the exaggeration: GUI input (polled), the automatic choice, what the view shows
+    def _poll_exaggeration(self) -> None:
+        """A user's input in the GUI: the Auto box ticked or unticked, the slider moved (a
+        moved slider sets the factor by hand)."""
+        g = self._gui
+        if not g:
+            return
+        try:
+            auto = bool(g["exaggeration_auto"].value)
+            value = float(g["exaggeration"].value)
+        except (TypeError, ValueError):
+            return
+        lo, hi = EXAGGERATION_RANGE
+        with self._lock:
+            if auto != self._auto_shown:
+                if auto and not self._auto:
+                    self._factor_auto = None
+                if not auto and self._auto:
+                    self._manual = self._factor
+                self._auto = self._auto_shown = auto
+            elif math.isfinite(value) and abs(value - self._slider_shown) > 1e-6:
+                self._auto = False
+                self._manual = self._factor = min(max(value, lo), hi)
+                self._slider_shown = value
+
+    def _note_deflection(self, row: np.ndarray, k: int) -> None:
+        """Remember the largest deflection |w| [m] of the long link (estimate and truth) in
+        this row for the window of the automatic choice."""
+        w = math.nan
+        for tag, smp in self._smp.items():
+            pose = self._pose(tag, row)
+            if pose is None or smp.n_modes == 0:
+                continue
+            v = float(np.max(np.abs(smp.shape @ pose[0][2:])))
+            w = v if not w >= v else w
+        t = k / self._sample_rate
+        with self._lock:
+            d = self._defl
+            if d and t < d[-1][0]:  # the writer restarted
+                d.clear()
+            if math.isfinite(w):
+                d.append((t, w))
+            while d and d[0][0] < t - AUTO_WINDOW_S:
+                d.popleft()
+
+    def _choose_exaggeration(self) -> float:
+        with self._lock:
+            if self._auto:
+                w = max((v for _, v in self._defl), default=math.nan)
+                self._factor = self._factor_auto = auto_exaggeration(self._factor_auto, w,
+                                                                     self.rig.L)
+            else:
+                self._factor = self._manual
+            return self._factor
+
+    def _show_exaggeration(self) -> None:
+        """The factor in effect on the slider, the Auto box and the scene's label."""
+        with self._lock:
+            factor, auto = self._factor, self._auto
+        g = self._gui
+        if g:
+            slider, box = g["exaggeration"], g["exaggeration_auto"]
+            # never overwrite a user's input that arrived since the last poll (next tick's)
+            if abs(float(slider.value) - self._slider_shown) <= 1e-6 \
+                    and abs(float(slider.value) - factor) > 1e-6:
+                slider.value = factor
+                self._slider_shown = factor
+            if bool(box.value) == self._auto_shown and bool(box.value) != auto:
+                box.value = auto
+                self._auto_shown = auto
+        text = f"deflection drawn x{factor:g} ({'auto' if auto else 'manual'})"
+        label = self._h.get(f"{ROOT}/label")
+        if label is not None and text != self._label_shown:
+            label.text = text
+            self._label_shown = text
 
     # ------------------------------------------------------------------------- statistics
     def stats(self) -> dict[str, Any]:
@@ -415,7 +590,8 @@ class ViserView:
             "update_ms_p95": float(np.percentile(durs, 95) * 1e3) if durs is not None else None,
             "update_ms_max": float(durs.max() * 1e3) if durs is not None else None,
             **counts, "last_k": last_k, "last_error": last_error, "clients": clients,
-            "exaggeration": ex, "show_truth": truth, "show_trails": trails,
+            "exaggeration": ex, "exaggeration_auto": self.exaggeration_state()[
+                "exaggeration_auto"], "show_truth": truth, "show_trails": trails,
             "trail_points": {m: int(t.points.shape[0]) for m, t in self._trails.items()},
             "trail_capacity": next(iter(self._trails.values())).capacity,
             "truth_modes": self._smp["true"].n_modes, "estimator_modes": self._smp["est"].n_modes,
@@ -428,8 +604,10 @@ class ViserView:
         sc = sv.scene
         sc.set_up_direction("+y")
         cx = 0.5 * (rig.x_10 + rig.x_20)
-        sv.initial_camera.position = (cx, 0.45, 1.9)
-        sv.initial_camera.look_at = (cx, 0.45, 0.0)
+        fov = float(getattr(sv.initial_camera, "fov", math.radians(75.0)))
+        position, look_at = camera_framing(rig, fov)
+        sv.initial_camera.position = position
+        sv.initial_camera.look_at = look_at
         h = self._h
         h[f"{ROOT}/grid"] = sc.add_grid(f"{ROOT}/grid", width=1.6, height=1.2, plane="xy",
                                         cell_size=0.1, section_size=0.5,
@@ -467,17 +645,60 @@ class ViserView:
             trail = (f"{TRUTH}/trail_ee_true" if m == "ee_true" else f"{ROOT}/trails/{m}")
             h[trail] = sc.add_line_segments(trail, zero_segs, color, thickness=0.002,
                                             visible=False)
+        h[f"{ROOT}/label"] = sc.add_label(
+            f"{ROOT}/label", "deflection drawn x1", position=(rig.x_10 - rig.stroke, -0.05, 0.0))
         gui = sv.gui
+        self._fold_panel(gui)
         gui.add_markdown(
             "**flexrig** live view (x-y plane, y up). Blue: estimate; orange: truth; "
             "green: desired end-effector. Trails: last "
             f"{self.trail_s:g} s of rig time.")
+        self._gui["exaggeration_auto"] = gui.add_checkbox(
+            "Auto deformation", self._auto,
+            hint=f"Draw the largest deflection of the last {AUTO_WINDOW_S:g} s as "
+                 f"~{AUTO_TARGET:.0%} of the link length; moving the slider sets it by hand")
         self._gui["exaggeration"] = gui.add_slider(
-            "Deformation x", min=EXAGGERATION_RANGE[0], max=EXAGGERATION_RANGE[1], step=1.0,
-            initial_value=self._exaggeration0,
+            "Deformation x", min=EXAGGERATION_RANGE[0], max=EXAGGERATION_RANGE[1], step=0.1,
+            initial_value=self._factor,
             hint="Scales the drawn deflection of the long link (1 = true scale)")
+        self._slider_shown = float(self._gui["exaggeration"].value)
+        self._auto_shown = bool(self._gui["exaggeration_auto"].value)
         self._gui["show_truth"] = gui.add_checkbox("Show truth", self._show_truth0)
         self._gui["show_trails"] = gui.add_checkbox("Show trails", self._show_trails0)
+        sv.on_client_connect(self._on_client_connect)
+        self._show_exaggeration()
+
+    @staticmethod
+    def _fold_panel(gui) -> None:
+        """viser's control panel folded (a bar the user can open), no share button: the
+        panel would otherwise cover most of an embedded view."""
+        import warnings
+
+        try:
+            gui.configure_theme(show_share_button=False, control_width="small")
+        except TypeError:  # an older viser without these options
+            pass
+        panel = getattr(gui, "main_panel", None)
+        if panel is not None and hasattr(panel, "minimize"):
+            panel.dock_left()  # folded to a strip beside the view, not over it
+            panel.minimize()
+        else:  # older viser: the collapsible layout
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", DeprecationWarning)
+                gui.configure_theme(control_layout="collapsible", show_share_button=False)
+
+    @staticmethod
+    def _on_client_connect(client) -> None:
+        """Remove the viser client's own notices (software WebGL rendering): they sit on top
+        of the view, and the dashboard says so itself."""
+        try:
+            from viser._messages import RemoveNotificationMessage
+
+            conn = client._websock_connection
+        except (ImportError, AttributeError):  # another viser: nothing to remove
+            return
+        for notice in VISER_NOTICES:
+            conn.queue_message(RemoveNotificationMessage(notice))
 
     # ------------------------------------------------------------------------- update loop
     def _run(self) -> None:
@@ -520,6 +741,11 @@ class ViserView:
         with self._lock:
             self._counts["rows_read"] += n
             self._counts["gap_samples"] += int(read.gap)
+        self._poll_exaggeration()
+        if n:
+            self._note_deflection(read.rows[-1], int(read.k[-1]))
+        self._choose_exaggeration()
+        self._show_exaggeration()
         if n == 0:
             # nothing new (loop halted or stopped): redraw only when a control changed
             if self._last_row is None or self._controls() == self._drawn_controls:
@@ -601,4 +827,5 @@ class ViserView:
                 h[trail].visible = False
 
 
-__all__ = ["NODE_NAMES", "PortUnavailableError", "ViserView", "check_port_free"]
+__all__ = ["NODE_NAMES", "PortUnavailableError", "ViserView", "auto_exaggeration",
+           "camera_framing", "check_port_free"]

@@ -13,6 +13,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import signal
 import socket
 
@@ -120,6 +121,40 @@ def test_starts_idle_at_home_with_the_loop_running(api):
         assert key in loop
     later = wait_for(lambda: (n := state(api))["k"] > s["k"] and n, "the loop to advance")
     assert later["t"] > s["t"]
+
+
+def test_starts_in_mode_paper_damping_switched_off_and_a_bare_toggle_keeps_the_mode(api):
+    """Issue 10: at start {"enabled": true} without a mode switches on in the mode the
+    service starts in (paper+damping, off), with that mode's gains; off keeps the mode."""
+    s = state(api)
+    assert s["controller"]["enabled"] is False and s["controller"]["mode"] == "paper+damping"
+    assert s["view"] is None  # no 3D view in this app (--viser-port 0)
+    gains = s["gains"]
+    r = api.post("/api/controller", json={"enabled": True})
+    assert r.status_code == 200, r.text
+    assert r.json()["enabled"] is True and r.json()["mode"] == "paper+damping"
+    c = state(api)["controller"]
+    assert c["enabled"] is True and c["mode"] == "paper+damping"
+    r = api.post("/api/controller", json={"enabled": False})
+    assert r.status_code == 200, r.text
+    assert r.json()["enabled"] is False and r.json()["mode"] == "paper+damping"
+    s = state(api)
+    assert s["controller"]["enabled"] is False and s["controller"]["mode"] == "paper+damping"
+    assert s["gains"] == gains
+
+
+def test_switching_on_in_mode_off_is_422_and_says_which_modes(api):
+    r = api.post("/api/controller", json={"enabled": False, "mode": "off"})
+    assert r.status_code == 200, r.text
+    try:
+        before = snapshot(api)
+        error = assert_error(api.post("/api/controller", json={"enabled": True}), 422,
+                             "mode 'off'", "paper+damping")
+        assert error["kind"] == "rejected"
+        assert snapshot(api) == before
+    finally:
+        r = api.post("/api/controller", json={"enabled": False, "mode": "paper+damping"})
+        assert r.status_code == 200, r.text
 
 
 def test_config_describes_the_server(api):
@@ -281,6 +316,35 @@ def test_invalid_trajectory_is_422_and_changes_nothing(api, body, words):
     assert snapshot(api) == before
 
 
+CLASS_NAME = re.compile(r"\b[A-Z][a-z]+(?:[A-Z][a-z]*)+\b")  # LineTrajectory, TrajectoryPlan
+
+
+def test_a_line_to_where_the_rig_already_is_says_so_in_plain_words(api):
+    """Issue 10: a line started twice said "LineTrajectory has zero length ..."."""
+    go_home(api)
+    assert api.post("/api/trajectories", json=line()).status_code == 200
+    wait_idle(api)
+    before = snapshot(api)
+    messages = []
+    for body in (line(), line(start=NEAR)):  # the start defaulted, or given as the rig's pose
+        error = assert_error(api.post("/api/trajectories", json=body), 422,
+                             "the rig is already at (0.45, 0.78) m",
+                             "a line needs an end point different from its start")
+        messages.append(error["message"])
+    # ends that coincide elsewhere (checked before the start, 422 before 409)
+    error = assert_error(api.post("/api/trajectories", json=line(start=HOME, end=HOME)), 422,
+                         "a line needs an end point different from its start", "(0.4, 0.8) m")
+    messages.append(error["message"])
+    p2p = {"type": "p2p", "waypoints": [NEAR, [0.44, 0.78], [0.44, 0.78]], "duration": 0.4}
+    error = assert_error(api.post("/api/trajectories", json=p2p), 422,
+                         "waypoints 2 and 3", "same point (0.44, 0.78) m", "must differ")
+    messages.append(error["message"])
+    for message in messages:
+        assert not CLASS_NAME.search(message), message
+    assert snapshot(api) == before
+    go_home(api)
+
+
 @pytest.mark.parametrize("text", [
     '{"type": "line", "end": [NaN, 0.78], "duration": 0.2}',
     '{"type": "line", "end": [0.45, 0.78], "duration": Infinity}',
@@ -413,6 +477,58 @@ def test_gain_not_finite_is_422(api):
     assert_error(post_raw(api, "/api/gains", "{}"), 405)
     r = api.put("/api/gains", content=b'{"P": NaN}', headers={"content-type": "application/json"})
     assert_error(r, 422, "P", "finite")
+    assert snapshot(api) == before
+
+
+def test_gains_outside_the_box_need_allow_unstable_and_show_a_warning(api):
+    """Issue 10: the paper's own D 20 self-excites here, so it lies outside the validated box;
+    it stays reachable with an explicit opt-in, which is an event and a warning."""
+    from estimator_core.controller import D_BOUNDS, P_BOUNDS
+
+    before = snapshot(api)
+    bad = {"P": P_BOUNDS[1] + 5.0, "D": D_BOUNDS[1] + 5.0}
+    error = assert_error(api.put("/api/gains", json=bad), 422, "allow_unstable", "box")
+    assert {e["field"] for e in error["errors"]} == {"P", "D"}  # every bad field, not the first
+    assert snapshot(api) == before
+    assert state(api)["controller"]["warning"] is None
+    r = api.put("/api/gains", json={**bad, "allow_unstable": True})
+    assert r.status_code == 200, r.text
+    assert r.json()["allow_unstable"] is True and "outside the validated box" in r.json()["warning"]
+    c = state(api)["controller"]
+    assert c["allow_unstable"] is True and c["warning"] == r.json()["warning"]
+    client = api.app.state.runtime.client
+    _wait_for(lambda: any(e.get("type") == "unstable_gains" and e.get("D") == bad["D"]
+                         for e in client.events_since(0)[0]), "the unstable_gains event")
+    # other gains can change meanwhile; P, D back inside the box clear the warning
+    assert api.put("/api/gains", json={"K": 7.0}).json()["warning"] is not None
+    restore = {k: before[1][k] for k in ("P", "D", "K")}
+    r = api.put("/api/gains", json=restore)
+    assert r.status_code == 200, r.text
+    assert r.json()["warning"] is None and state(api)["controller"]["warning"] is None
+    assert snapshot(api) == before
+
+
+def test_a_gain_update_with_several_bad_fields_lists_each_with_what_is_allowed(api):
+    from estimator_core.controller import K_BOUNDS, P_BOUNDS, RETURN_BOUNDS_HZ
+    from server.api_models import CORNER_BOUNDS_HZ
+
+    def box(bounds):
+        return f"[{bounds[0]:g}, {bounds[1]:g}]"
+
+    before = snapshot(api)
+    body = {"P": "high", "D": before[1]["D"], "K": K_BOUNDS[1] + 1.0,
+            "gauge_hz": CORNER_BOUNDS_HZ[1] + 1.0,
+            "return_frequency_hz": RETURN_BOUNDS_HZ[0] / 2.0}
+    error = assert_error(api.put("/api/gains", json=body), 422)
+    by_field = {e["field"]: e["message"] for e in error["errors"]}
+    assert set(by_field) == {"P", "K", "gauge_hz", "return_frequency_hz"}  # not the valid D
+    assert "number" in by_field["P"] and box(P_BOUNDS) in by_field["P"]
+    assert box(K_BOUNDS) in by_field["K"]
+    assert box(CORNER_BOUNDS_HZ) in by_field["gauge_hz"]
+    assert box(RETURN_BOUNDS_HZ) in by_field["return_frequency_hz"]
+    for field, message in by_field.items():
+        assert f"{field}: {message}" in error["message"]  # the summary names every one too
+        assert "Value error" not in message
     assert snapshot(api) == before
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -144,17 +145,23 @@ def test_point_to_point_stops_at_waypoints() -> None:
      r"hold_before must be >= 0"),
     (lambda: LineTrajectory((0.4, math.inf), (0.5, 0.7), 0.5), r"start must be finite"),
     (lambda: LineTrajectory((0.4, 0.8, 0.1), (0.5, 0.7), 0.5), r"start must be a point"),
-    (lambda: LineTrajectory((0.4, 0.8), (0.4, 0.8), 0.5), r"zero length"),
+    (lambda: LineTrajectory((0.4, 0.8), (0.4, 0.8), 0.5),
+     r"^a line needs an end point different from its start: start and end are both "
+     r"\(0\.4, 0\.8\) m"),
     (lambda: LineTrajectory((0.4, 0.8), (0.5, 0.7), "1"), r"duration must be a real number"),
     (lambda: CircleTrajectory((0.45, 0.72), 0.0, 1.0), r"radius must be > 0"),
     (lambda: CircleTrajectory((0.45, 0.72), 0.05, 1.0, turns=0.0), r"turns must be > 0"),
-    (lambda: PointToPointTrajectory(((0.4, 0.8),), 1.0), r"at least 2 points, got 1"),
+    (lambda: PointToPointTrajectory(((0.4, 0.8),), 1.0),
+     r"^a point-to-point motion needs at least 2 waypoints, got 1"),
     (lambda: PointToPointTrajectory(((0.4, 0.8), (0.5, 0.7), (0.5, 0.7)), 1.0),
-     r"segment 1 .* zero length"),
+     r"^waypoints 2 and 3 \(counting from 1\) are the same point \(0\.5, 0\.7\) m: "
+     r"consecutive waypoints must differ"),
 ])
 def test_construction_is_validated(make, pattern: str) -> None:
-    with pytest.raises(TrajectoryError, match=pattern):
+    with pytest.raises(TrajectoryError, match=pattern) as info:
         make()
+    # the messages reach the CLI and the API: plain words, no class names (issue 10)
+    assert not re.search(r"\b[A-Z][a-z]+(?:[A-Z][a-z]*)+\b", str(info.value)), info.value
 
 
 def test_path_parameter_outside_unit_interval_raises() -> None:

@@ -6,18 +6,22 @@ the server's handles and on the wire as a websocket client receives it (viser's 
 16-byte header, zstd msgpack, 8-byte aligned binary buffers); GUI changes sent by that client
 (deformation exaggeration, show truth) take effect; non-finite poses hide their links; trails
 stay bounded; a busy port raises the clear error (both before viser starts and when viser
-moved to another port); the view stops cleanly. No timed assertions: waits poll with generous
-timeouts.
+moved to another port); the view stops cleanly; the automatic deflection exaggeration (the
+pure rule with its hysteresis, and in the view: automatic until a user sets it, automatic again
+once the Auto box is ticked); the camera frames the whole mechanism; viser's panel is folded
+and its software-WebGL notice removed. No timed assertions: waits poll with generous timeouts.
 """
 
 from __future__ import annotations
 
+import math
 import socket
 import threading
 
 import msgspec
 import numpy as np
 import pytest
+import viser
 import zstandard
 from _support import wait_for as _wait_for
 
@@ -30,9 +34,17 @@ from rig_emulator.emulator import EmulatorConfig
 from server import viser_view
 from server.telemetry import CHANNEL_INDEX as CI
 from server.telemetry import TELEMETRY_CHANNELS, TelemetryRing
-from server.viser_view import NODE_NAMES, PortUnavailableError, ViserView, check_port_free
-
-viser = pytest.importorskip("viser")
+from server.viser_view import (
+    AUTO_BAND,
+    AUTO_TARGET,
+    EXAGGERATION_RANGE,
+    NODE_NAMES,
+    PortUnavailableError,
+    ViserView,
+    auto_exaggeration,
+    camera_framing,
+    check_port_free,
+)
 
 HOST = "127.0.0.1"
 N_TRUE, N_EST = 3, 2
@@ -204,6 +216,14 @@ class WireClient:
     def send(self, message: dict):
         self.ws.send(msgspec.msgpack.encode(message))
 
+    def send_camera(self):
+        """What a browser sends first: viser counts a client as connected (and runs its
+        on_client_connect callbacks) from its first camera message."""
+        self.send({"type": "ViewerCameraMessage", "wxyz": (1.0, 0.0, 0.0, 0.0),
+                   "position": (0.1, 0.4, 0.7), "fov": math.radians(75.0), "near": 0.01,
+                   "far": 100.0, "image_height": 300, "image_width": 600,
+                   "look_at": (0.1, 0.4, 0.0), "up_direction": (0.0, 1.0, 0.0)})
+
     def close(self):
         self.ws.close()
         self.thread.join(5.0)
@@ -213,7 +233,7 @@ class WireClient:
 
 
 def test_scene_nodes_exist_and_follow_the_telemetry(make_view, bases):
-    view = make_view(trail_s=1.0)
+    view = make_view(trail_s=1.0, exaggeration=1.0)  # set by hand: true scale
     view.start()
     assert view.running and view.port == view.requested_port
     assert view.url == f"http://{HOST}:{view.port}"
@@ -257,7 +277,7 @@ def test_scene_nodes_exist_and_follow_the_telemetry(make_view, bases):
 
 
 def test_a_websocket_client_receives_the_scene_and_drives_the_gui(make_view, bases):
-    view = make_view()
+    view = make_view(exaggeration=1.0)
     view.start()
     client = view._client
     p = pose()
@@ -427,3 +447,161 @@ def test_bad_arguments_are_rejected(ring, bases):
     with pytest.raises(ValueError, match=r"exaggeration must be a number in \[1, 100\]"):
         view.set_exaggeration(0.5)
     assert view.stats()["running"] is False and view.port is None
+
+
+# ------------------------------------------------------------------------------- auto exaggeration
+
+LINK = 1.0  # m, the link length of the rule's tests
+
+
+def test_auto_exaggeration_draws_the_largest_deflection_as_a_tenth_of_the_link():
+    assert auto_exaggeration(None, 0.007, LINK) == 14.0  # 0.1 / 0.007 = 14.29: two digits
+    assert auto_exaggeration(None, 0.0625, LINK) == 1.6
+    assert auto_exaggeration(None, 0.0035, 0.5) == 14.0  # relative to the link's length
+    for w in np.geomspace(1e-3, 1e-1, 41):  # the unclamped range: drawn at 10 % +- rounding
+        g = auto_exaggeration(None, w, LINK)
+        assert abs(g * w / LINK - AUTO_TARGET) <= 0.05 * AUTO_TARGET + 1e-12, (w, g)
+
+
+def test_auto_exaggeration_is_clamped_to_1_100():
+    lo, hi = EXAGGERATION_RANGE
+    assert (lo, hi) == (1.0, 100.0)
+    assert auto_exaggeration(None, 0.5, LINK) == lo  # a deflection of half the link: true scale
+    assert auto_exaggeration(None, 1e-6, LINK) == hi
+    assert auto_exaggeration(None, 0.0, LINK) == hi  # nothing to see: as large as allowed
+    for g0 in (None, 1.0, 7.0, 100.0):
+        for w in (0.0, 1e-9, 1e-4, 0.01, 0.3, 3.0):
+            assert lo <= auto_exaggeration(g0, w, LINK) <= hi
+    assert auto_exaggeration(100.0, 1e-7, LINK) == hi  # at a limit it stays there
+    assert auto_exaggeration(1.0, 0.9, LINK) == lo
+
+
+def test_auto_exaggeration_has_hysteresis():
+    g = auto_exaggeration(None, 0.007, LINK)
+    # while the drawn deflection stays within 5 %..20 % of the link the factor stays
+    lo_edge, hi_edge = AUTO_BAND[0] * LINK / g, AUTO_BAND[1] * LINK / g
+    for w in (0.004, lo_edge, 0.0055, 0.009, 0.012, hi_edge, 0.0071):
+        assert auto_exaggeration(g, w, LINK) == g, w
+    # beyond the band: a fresh choice, smaller for a growing deflection, larger for a fading one
+    up = auto_exaggeration(g, 1.01 * hi_edge, LINK)
+    down = auto_exaggeration(g, 0.99 * lo_edge, LINK)
+    assert up == auto_exaggeration(None, 1.01 * hi_edge, LINK) < g
+    assert down == auto_exaggeration(None, 0.99 * lo_edge, LINK) > g
+    # no flicker: a deflection wobbling +-3 % about the switching point switches once
+    drawn, cur = [], g
+    for i in range(40):
+        cur = auto_exaggeration(cur, hi_edge * (1 + 0.03 * (-1) ** i), LINK)
+        drawn.append(cur)
+    assert drawn[0] < g and set(drawn) == {drawn[0]}
+    # a fresh choice lies inside the band, so choosing again keeps it
+    for w in np.geomspace(1e-4, 1.0, 61):
+        g1 = auto_exaggeration(None, w, LINK)
+        assert auto_exaggeration(g1, w, LINK) == g1, w
+
+
+def test_auto_exaggeration_without_a_deflection_and_bad_arguments():
+    assert auto_exaggeration(14.0, math.nan, LINK) == 14.0  # no finite pose: keep the factor
+    assert auto_exaggeration(None, math.inf, LINK) == 1.0
+    assert auto_exaggeration(14.0, -1.0, LINK) == 14.0
+    assert auto_exaggeration(500.0, 0.007, LINK) == 14.0  # a current outside [1, 100]: ignored
+    for kw in (dict(length=0.0), dict(band=(0.2, 0.05)), dict(target=0.3), dict(limits=(0.5, 2))):
+        args = {"current": None, "max_deflection": 0.01, "length": LINK} | kw
+        with pytest.raises(ValueError, match="need"):
+            auto_exaggeration(**args)
+
+
+def test_the_camera_frames_the_whole_mechanism():
+    rig = CONFIG.emulator.rig
+    fov = math.radians(75.0)
+    top = rig.l_2 * rig.L / rig.l_J  # the highest end-effector (the joint at l_2 above the rails)
+    box = [(x, y) for x in (rig.x_10 - rig.stroke, rig.x_20 + rig.stroke) for y in (0.0, top)]
+    for aspect in (1.3, 2.0):
+        pos, look = camera_framing(rig, fov, aspect)
+        assert pos[:2] == look[:2] and look[2] == 0.0 and pos[2] > 0  # along -z onto the plane
+        half = pos[2] * math.tan(fov / 2)
+        ndc = [(abs(x - look[0]) / (half * aspect), abs(y - look[1]) / half) for x, y in box]
+        assert max(max(v) for v in ndc) <= 1.0  # rails, sleds and links are all in view
+        assert max(max(v) for v in ndc) >= 0.8  # and fill it: not a speck in the middle
+    with pytest.raises(ValueError, match="fov"):
+        camera_framing(rig, 0.0)
+
+
+def _max_deflection(bases, p) -> float:
+    out = 0.0
+    for tag in ("est", "true"):
+        smp = link_sampling(bases[tag], 101)
+        qe = np.array([p[f"qe_{tag}_{i}"] for i in range(1, smp.n_modes + 1)])
+        out = max(out, float(np.max(np.abs(smp.shape @ qe))))
+    return out
+
+
+def test_the_exaggeration_is_automatic_until_a_user_sets_it(make_view, bases):
+    view = make_view()  # default: automatic
+    assert view.exaggeration_state() == {"exaggeration": 1.0, "exaggeration_auto": True}
+    view.start()
+    client = view._client
+    length = CONFIG.emulator.rig.L
+    p1 = pose()
+    wait_drawn(view, client.write(400, p1) - 8)
+    want = auto_exaggeration(None, _max_deflection(bases, p1), length)
+    assert 1.0 < want < 100.0  # the pose's deflection is one the rule scales up
+    wait_for(lambda: view.stats()["exaggeration"] == want, what="the automatic factor")
+    seg, _ = expected_segments(bases["est"], p1, "est", exaggeration=want)
+    wait_for(lambda: np.allclose(view.handles[EST_LINK].points, seg, atol=1e-6),
+             what="the link drawn with the automatic factor")
+    assert view.exaggeration_state() == {"exaggeration": want, "exaggeration_auto": True}
+    wait_for(lambda: view.handles["/flexrig/label"].text == f"deflection drawn x{want:g} (auto)",
+             what="the factor written in the scene")
+
+    wire = WireClient(view.port)
+    try:
+        wire.send_camera()
+        # viser's control panel is folded, its software-WebGL notice removed for this client,
+        # the camera frames the mechanism
+        wait_for(lambda: wire.find("GuiSetPanelCollapsedMessage", uuid="viser-control-panel",
+                                   collapsed=True), what="the folded control panel")
+        wait_for(lambda: wire.find("RemoveNotificationMessage",
+                                   uuid="webgl-software-rendering"), what="the notice removed")
+        cam = wait_for(lambda: wire.find("SetCameraPositionMessage"), what="the camera")[-1]
+        fov = float(getattr(view.server.initial_camera, "fov", math.radians(75.0)))
+        np.testing.assert_allclose(cam["position"], camera_framing(CONFIG.emulator.rig, fov)[0])
+
+        # a user moves the slider: that factor wins, also when the deflection changes
+        slider = wait_for(lambda: [m for m in wire.find("GuiSliderMessage")
+                                   if m["props"]["label"].startswith("Deformation")],
+                          what="the exaggeration slider")[-1]
+        wire.send({"type": "GuiUpdateMessage", "uuid": slider["uuid"],
+                   "updates": {"value": 3.0}})
+        wait_for(lambda: view.exaggeration_state() == {"exaggeration": 3.0,
+                                                        "exaggeration_auto": False},
+                 what="the user's factor")
+        p2 = pose(qe_est=(0.04, -0.01), qe_true=(0.04, -0.01, 0.002))
+        wait_drawn(view, client.write(400, p2) - 8)
+        seg3, _ = expected_segments(bases["est"], p2, "est", exaggeration=3.0)
+        wait_for(lambda: np.allclose(view.handles[EST_LINK].points, seg3, atol=1e-6),
+                 what="the new pose drawn at the user's factor")
+        assert view.exaggeration_state()["exaggeration"] == 3.0
+        box = [m for m in wire.find("GuiCheckboxMessage")
+               if m["props"]["label"] == "Auto deformation"][-1]
+        wait_for(lambda: wire.find("GuiUpdateMessage", uuid=box["uuid"]),
+                 what="the Auto box unticked on the wire")
+        assert wire.find("GuiUpdateMessage", uuid=box["uuid"])[-1]["updates"]["value"] is False
+
+        # ticking Auto again: chosen automatically, from the largest deflection of the window
+        wire.send({"type": "GuiUpdateMessage", "uuid": box["uuid"], "updates": {"value": True}})
+        w = max(_max_deflection(bases, p1), _max_deflection(bases, p2))  # both within 3 s
+        want2 = auto_exaggeration(None, w, length)
+        assert want2 != want and want2 != 3.0
+        wait_for(lambda: view.exaggeration_state() == {"exaggeration": want2,
+                                                        "exaggeration_auto": True},
+                 what="automatic again")
+    finally:
+        wire.close()
+    view.set_exaggeration(20.0)  # the API sets it by hand too
+    assert view.exaggeration_state() == {"exaggeration": 20.0, "exaggeration_auto": False}
+    wait_for(lambda: view.stats()["exaggeration"] == 20.0, what="the API's factor kept")
+    view.set_exaggeration_auto()
+    wait_for(lambda: view.exaggeration_state() == {"exaggeration": want2,
+                                                    "exaggeration_auto": True},
+             what="automatic after set_exaggeration_auto")
+    assert view.stats()["errors"] == 0, view.stats()["last_error"]

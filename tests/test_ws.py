@@ -359,8 +359,7 @@ def test_channel_subscription_by_query_and_message(server):
 
 def test_loop_events_arrive_in_the_frames(loop, server):
     _, client = loop
-    if not hasattr(client, "events_since"):
-        pytest.skip("the loop client has no events_since yet")
+    assert hasattr(client, "events_since"), "the loop client has lost events_since"
     with connect(server.url("channels=")) as ws:
         recv_type(ws, "frame")
         reply = client.command("set_controller", enabled=False)

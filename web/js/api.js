@@ -46,6 +46,23 @@ export function errorMessage(body, status, statusText) {
   return pick(body.error) || pick(body.detail) || pick(body.message) || fallback;
 }
 
+/** The per-field problems of an error body as [{field, message}]: the server's
+ * error.errors (one per bad field), or FastAPI's detail list; [] when there are none. */
+export function fieldErrors(body) {
+  if (!body || typeof body !== "object") return [];
+  const list = body.error && Array.isArray(body.error.errors) ? body.error.errors : Array.isArray(body.detail) ? body.detail : [];
+  const out = [];
+  for (const e of list) {
+    if (!e || typeof e !== "object") continue;
+    if (typeof e.message === "string") out.push({ field: typeof e.field === "string" ? e.field : "", message: e.message });
+    else if (typeof e.msg === "string") {
+      const loc = Array.isArray(e.loc) ? e.loc.filter((p) => p !== "body").join(".") : "";
+      out.push({ field: loc, message: e.msg });
+    }
+  }
+  return out;
+}
+
 /**
  * fetch JSON. Mutating methods (and GETs too, harmlessly) carry the bearer token when the page
  * URL has one. Resolves to the parsed body; rejects with ApiError(status, message) otherwise.

@@ -1,7 +1,7 @@
 // Side-panel controls: trajectory launcher, gains, controller switch/mode, actions.
 // Every request shows the server's own error message (409/422/500 ...) next to the control.
 
-import { api } from "./api.js";
+import { api, fieldErrors } from "./api.js";
 
 const $ = (id) => document.getElementById(id);
 
@@ -37,6 +37,11 @@ async function guarded(btn, errId, fn) {
   } finally {
     if (btn) btn.disabled = false;
   }
+}
+
+/** A gain as shown in its box (and so in its slider): at most 4 decimals. */
+export function formatGain(v) {
+  return String(+Number(v).toFixed(4));
 }
 
 // ------------------------------------------------------------------------------- validation
@@ -193,22 +198,28 @@ export class Controls {
   }
 
   // -- gains --------------------------------------------------------------------------------
+  // Bounds are the server's (/api/config gain_bounds, the controller's constants): the
+  // dashboard only checks that a field holds a number and shows the server's 422 errors, one
+  // per field. A slider always shows its box's value (its range widens to show a value outside
+  // the validated box, e.g. one accepted with allow_unstable).
   wireGains() {
     this.gainFields = {
-      P: { num: "gain-p", slider: "gain-p-slider", lo: 5, hi: 20 },
-      D: { num: "gain-d", slider: "gain-d-slider", lo: 5, hi: 20 },
-      K: { num: "gain-k", slider: "gain-k-slider", lo: 0, hi: 20 },
-      velocity_error_hz: { num: "gain-velocity-error-hz", lo: 0, hi: 2 },
-      acceleration_hz: { num: "gain-acceleration-hz", lo: 0, hi: 2 },
-      gauge_hz: { num: "gain-gauge-hz", lo: 0, hi: 2 },
-      return_frequency_hz: { num: "gain-return-frequency-hz", lo: 0.05, hi: 5 },
+      P: { num: "gain-p", slider: "gain-p-slider", lo: 5, hi: 20, unit: "1/s²", step: 0.1 },
+      D: { num: "gain-d", slider: "gain-d-slider", lo: 5, hi: 20, unit: "1/s", step: 0.1 },
+      K: { num: "gain-k", slider: "gain-k-slider", lo: 0, hi: 20, unit: "1/s", step: 0.1 },
+      velocity_error_hz: { num: "gain-velocity-error-hz", lo: 0, hi: 2, unit: "Hz" },
+      acceleration_hz: { num: "gain-acceleration-hz", lo: 0, hi: 2, unit: "Hz" },
+      gauge_hz: { num: "gain-gauge-hz", lo: 0, hi: 2, unit: "Hz" },
+      return_frequency_hz: { num: "gain-return-frequency-hz", lo: 0.05, hi: 5, unit: "Hz" },
     };
+    this.gainsInEffect = null; // the last gains the server reported
     for (const [key, f] of Object.entries(this.gainFields)) {
       const num = $(f.num);
       const slider = f.slider ? $(f.slider) : null;
       num.addEventListener("input", () => {
         this.gainsDirty.add(key);
-        if (slider && num.value !== "" && Number.isFinite(+num.value)) slider.value = num.value;
+        this.clearFieldError(key);
+        this.syncSlider(key);
         this.gainsNote();
       });
       num.addEventListener("keydown", (ev) => {
@@ -216,8 +227,11 @@ export class Controls {
       });
       if (slider) {
         slider.addEventListener("input", () => {
-          num.value = slider.value;
+          const v = Math.round(Number(slider.value) / f.step) * f.step;
+          num.value = formatGain(v);
           this.gainsDirty.add(key);
+          this.clearFieldError(key);
+          this.syncSlider(key);
           this.gainsNote();
         });
         slider.addEventListener("change", () => this.applyGains()); // release of the slider applies
@@ -226,91 +240,243 @@ export class Controls {
     $("gains-apply").addEventListener("click", () => this.applyGains());
   }
 
+  /** The validated ranges from /api/config gain_bounds ({key: {range: [lo, hi], unit}} or
+   * {key: [lo, hi]}): the sliders' ranges and the hints. */
+  setGainBounds(bounds) {
+    if (!bounds || typeof bounds !== "object") return;
+    for (const [key, f] of Object.entries(this.gainFields)) {
+      const b = bounds[key];
+      const r = Array.isArray(b) ? b : b && Array.isArray(b.range) ? b.range : null;
+      if (!r || r.length !== 2 || !r.every((v) => typeof v === "number" && Number.isFinite(v)) || !(r[0] < r[1])) continue;
+      [f.lo, f.hi] = r;
+      if (b && typeof b.unit === "string") f.unit = b.unit;
+      const num = $(f.num);
+      num.title = `allowed: [${f.lo}, ${f.hi}] ${f.unit}`;
+      this.syncSlider(key);
+    }
+  }
+
+  /** The slider shows exactly its box's value (range widened when the value lies outside). */
+  syncSlider(key) {
+    const f = this.gainFields[key];
+    if (!f || !f.slider) return;
+    const num = $(f.num);
+    const sl = $(f.slider);
+    const raw = (num.value ?? "").trim();
+    const v = raw === "" ? NaN : Number(raw);
+    if (!Number.isFinite(v)) {
+      sl.min = String(f.lo);
+      sl.max = String(f.hi);
+      sl.disabled = true; // nothing to show: the box holds no number
+      return;
+    }
+    sl.disabled = false;
+    sl.min = String(Math.min(f.lo, v));
+    sl.max = String(Math.max(f.hi, v));
+    sl.value = String(v);
+    sl.classList.toggle("outside", v < f.lo || v > f.hi);
+    sl.title = v < f.lo || v > f.hi ? `${key} = ${v} lies outside the validated range [${f.lo}, ${f.hi}] ${f.unit}` : "";
+  }
+
   gainsNote() {
     setNote("gains-note", this.gainsDirty.size ? `edited: ${[...this.gainsDirty].join(", ")}` : "");
   }
 
-  /** Server gains into the form (fields being edited are left alone). */
+  showFieldError(key, msg) {
+    const f = this.gainFields[key];
+    if (!f) return;
+    const el = $(`${f.num}-error`);
+    if (el) {
+      el.textContent = msg || "";
+      el.hidden = !msg;
+    }
+    if (msg && !f.slider) {
+      const box = $("gain-corners");
+      if (box) box.open = true; // a corner's error must be seen
+    }
+  }
+
+  /** An edit ends the field's error and its rejection mark. */
+  clearFieldError(key) {
+    const f = this.gainFields[key];
+    if (!f) return;
+    $(f.num).classList.remove("rejected", "invalid");
+    this.showFieldError(key, "");
+  }
+
+  /** Server gains into the form (fields being edited are left alone, unless force). */
   showGains(g, { force = false } = {}) {
     if (!g) return;
+    this.gainsInEffect = { ...(this.gainsInEffect || {}), ...g };
     for (const [key, f] of Object.entries(this.gainFields)) {
-      if (!(key in g) || g[key] == null) continue;
+      if (!(key in g) || g[key] == null || !Number.isFinite(+g[key])) continue;
       if (!force && (this.gainsDirty.has(key) || document.activeElement === $(f.num) || (f.slider && document.activeElement === $(f.slider)))) continue;
-      const v = +g[key];
-      $(f.num).value = String(+v.toFixed(4));
-      if (f.slider) $(f.slider).value = String(v);
-      $(f.num).classList.remove("invalid");
+      const num = $(f.num);
+      num.value = formatGain(+g[key]);
+      num.classList.remove("invalid"); // a "rejected" mark stays until the field is edited
+      this.syncSlider(key);
     }
+    if ("warning" in g) this.showGainsWarning(g.warning);
+  }
+
+  /** controller.warning of GET /api/state (gains outside the validated box accepted with
+   * allow_unstable); absent or null: nothing shown. */
+  showGainsWarning(w) {
+    const el = $("gains-warning");
+    if (!el) return;
+    const text = typeof w === "string" && w.trim() ? w.trim() : "";
+    el.textContent = text ? `⚠ ${text}` : "";
+    el.hidden = !text;
+  }
+
+  allowedText(key) {
+    const f = this.gainFields[key];
+    return f ? ` (allowed: [${f.lo}, ${f.hi}] ${f.unit})` : "";
   }
 
   async applyGains() {
     showError("gains-error", "");
     const body = {};
-    try {
-      for (const key of this.gainsDirty) {
-        const f = this.gainFields[key];
-        body[key] = readNum(f.num, key, { lo: f.lo, hi: f.hi });
+    const bad = [];
+    for (const key of this.gainsDirty) {
+      const f = this.gainFields[key];
+      try {
+        body[key] = readNum(f.num, key); // a finite number; the bounds are the server's
+      } catch (e) {
+        if (!(e instanceof InputError)) throw e;
+        bad.push(key);
+        this.showFieldError(key, `${e.message}${this.allowedText(key)}`);
       }
-    } catch (e) {
-      if (e instanceof InputError) {
-        showError("gains-error", `${e.message} (allowed: P, D in [5, 20]; K in [0, 20]; corners in [0, 2] Hz; return in [0.05, 5] Hz)`);
-        return;
-      }
-      throw e;
+    }
+    if (bad.length) {
+      showError("gains-error", `not sent: ${bad.join(", ")} ${bad.length === 1 ? "needs" : "need"} a number (marked below); nothing changed`);
+      return;
     }
     if (!Object.keys(body).length) {
       setNote("gains-note", "nothing edited");
       return;
     }
-    const res = await guarded($("gains-apply"), "gains-error", () => api("PUT", "/api/gains", body));
-    if (res) {
-      this.gainsDirty.clear();
-      this.showGains(res.gains || res, { force: true });
-      setNote("gains-note", "applied", true);
+    const btn = $("gains-apply");
+    btn.disabled = true;
+    let res;
+    try {
+      res = await api("PUT", "/api/gains", body);
+    } catch (e) {
+      await this.gainsRejected(body, e);
+      return;
+    } finally {
+      btn.disabled = false;
     }
+    for (const key of Object.keys(body)) {
+      this.gainsDirty.delete(key);
+      this.clearFieldError(key);
+    }
+    this.showGains(res.gains || res, { force: true });
+    setNote("gains-note", "applied", true);
+    this.onChange && this.onChange();
+  }
+
+  /** A refused PUT /api/gains: each error at its field; a 422 changed nothing, so every field
+   * of the request shows the gain in effect again, a rejected one marked until edited. */
+  async gainsRejected(body, e) {
+    const status = e && e.status ? ` (HTTP ${e.status})` : "";
+    if (!e || e.status !== 422) {
+      showError("gains-error", `${e && e.message ? e.message : e}${status}`); // input kept
+      return;
+    }
+    const errors = fieldErrors(e.body);
+    const byField = {};
+    const other = [];
+    for (const er of errors) {
+      if (er.field in this.gainFields) byField[er.field] = byField[er.field] ? `${byField[er.field]}; ${er.message}` : er.message;
+      else other.push(er.field ? `${er.field}: ${er.message}` : er.message);
+    }
+    const keys = Object.keys(body);
+    if (!Object.keys(byField).length && keys.length === 1) byField[keys[0]] = e.message; // the loop's own refusal
+    for (const key of keys) this.gainsDirty.delete(key);
+    let inEffect = null;
+    try {
+      inEffect = await api("GET", "/api/gains");
+    } catch {
+      inEffect = this.gainsInEffect;
+    }
+    this.showGains(inEffect, { force: true });
+    for (const [key, msg] of Object.entries(byField)) {
+      $(this.gainFields[key].num).classList.add("rejected");
+      this.showFieldError(key, `${key} = ${body[key]} rejected: ${msg}`);
+    }
+    const n = Object.keys(byField).length;
+    let summary = n ? `nothing changed: ${n === 1 ? "1 value was" : `${n} values were`} rejected (marked below); the fields show the gains in effect` : e.message;
+    if (other.length && n) summary += `; ${other.join("; ")}`;
+    showError("gains-error", `${summary}${status}`);
+    this.gainsNote();
   }
 
   // -- controller ---------------------------------------------------------------------------
-  /** The select lists the active modes; "off" is the switch's job (the loop treats enabled
-   * with mode "off" as switched off). */
+  /** The select lists the server's modes and shows the server's mode (nothing before the
+   * server's state is known: no stale default). */
   setModes(modes) {
     if (!Array.isArray(modes) || !modes.length) return;
-    const active = modes.filter((m) => m !== "off");
-    if (!active.length) return;
+    this.modes = modes.filter((m) => typeof m === "string" && m);
     const sel = $("controller-mode");
-    const cur = sel.value;
     sel.innerHTML = "";
-    for (const m of active) {
+    if (!this.server.mode) {
+      const o = document.createElement("option");
+      o.value = "";
+      o.textContent = "…";
+      sel.appendChild(o);
+    }
+    for (const m of this.modes) {
       const o = document.createElement("option");
       o.value = o.textContent = m;
       sel.appendChild(o);
     }
-    if (active.includes(cur)) sel.value = cur;
+    this.showSelectedMode();
+  }
+
+  /** The select at the server's mode (an unknown mode is added, the placeholder removed). */
+  showSelectedMode() {
+    const sel = $("controller-mode");
+    const mode = this.server.mode;
+    if (!mode) {
+      sel.disabled = true;
+      return;
+    }
+    for (const o of [...sel.options]) if (o.value === "") o.remove();
+    if (![...sel.options].some((o) => o.value === mode)) {
+      const o = document.createElement("option");
+      o.value = o.textContent = mode;
+      sel.appendChild(o);
+    }
+    if (sel.value !== mode) sel.value = mode;
+    sel.disabled = this.controllerPending;
   }
 
   wireController() {
     const tog = $("controller-toggle");
     const sel = $("controller-mode");
-    const send = async (enabled, mode) => {
+    const send = async (body) => {
       this.controllerPending = true;
       tog.disabled = true;
       sel.disabled = true;
-      const body = mode === undefined ? { enabled } : { enabled, mode };
       const res = await guarded(null, "controller-error", () => api("POST", "/api/controller", body));
       this.controllerPending = false;
       tog.disabled = false;
-      sel.disabled = false;
       if (res) {
-        this.showController({ enabled: !!res.enabled, mode: res.mode ?? mode }, "reply");
+        this.showController({ enabled: !!res.enabled, mode: res.mode ?? body.mode }, "reply");
       } else {
         // rejected: show the server's state again
         this.showController(this.server, "revert");
       }
       this.onChange && this.onChange();
     };
-    // on: with the selected mode; off: the mode stays as it is
-    tog.addEventListener("change", () => send(tog.checked, tog.checked ? sel.value : undefined));
-    sel.addEventListener("change", () => send(!!this.server.enabled, sel.value));
+    // the switch keeps the server's mode (a toggle without a mode uses the current one)
+    tog.addEventListener("change", () => send({ enabled: tog.checked }));
+    // a mode change is sent at once; "off" switches off
+    sel.addEventListener("change", () => {
+      if (!sel.value) return;
+      send({ enabled: !!this.server.enabled && sel.value !== "off", mode: sel.value });
+    });
   }
 
   /** Controller state from /api/state, the stream or a reply. */
@@ -331,9 +497,7 @@ export class Controls {
     el.dataset.source = source || "";
     if (!this.controllerPending) {
       $("controller-toggle").checked = !!s.enabled;
-      const sel = $("controller-mode");
-      // an "off" mode leaves the select at the mode the switch will use
-      if (s.mode && s.mode !== "off" && document.activeElement !== sel && [...sel.options].some((o) => o.value === s.mode)) sel.value = s.mode;
+      this.showSelectedMode();
     }
     $("clear-fault").hidden = !(s.fault && this.hasEndpoint("POST", "/api/fault/clear"));
   }

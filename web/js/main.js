@@ -195,6 +195,8 @@ async function pollState() {
     const c = st.controller || {};
     controls.showController({ enabled: c.enabled, mode: c.mode, fault: !!st.fault, flags: c.flags_latched }, "state");
     if (st.gains) controls.showGains(st.gains);
+    controls.showGainsWarning(c.warning ?? null); // absent (an older server): nothing to warn
+    showViewFactor(st.view);
     controls.showTrajectoryState(st);
     // GET /api/state carries the loop statistics under "loop" (rtf, overruns, lateness, ...)
     const ls = st.loop || st.stats;
@@ -287,6 +289,7 @@ function applyConfig(cfg) {
   info.config = cfg;
   const cmodes = cfg.controller_modes;
   if (Array.isArray(cmodes) && cmodes.length) setModes(cmodes);
+  controls.setGainBounds(cfg.gain_bounds);
   // viser 3-D view: same host as this page, its own port
   const port = cfg.viser_port;
   const panel = $("viser-panel");
@@ -325,6 +328,49 @@ function setViserShown(on) {
 }
 $("viser-toggle").addEventListener("click", () => setViserShown(!viserShown));
 $("viser-start").addEventListener("click", () => setViserShown(true));
+
+// ---- 3-D view: never narrower than viser's desktop layout ----
+// Below 576 CSS px viser switches to its mobile layout, a bottom sheet that opens over the view;
+// a narrower panel shows the page at VISER_MIN_WIDTH px, scaled down to fit.
+const VISER_MIN_WIDTH = 600;
+function fitViserFrame() {
+  const frame = $("viser-frame");
+  const body = frame.parentElement;
+  const w = body.clientWidth, h = body.clientHeight;
+  if (!w || !h) return;
+  const s = Math.min(1, w / VISER_MIN_WIDTH);
+  frame.style.width = `${w / s}px`;
+  frame.style.height = `${h / s}px`;
+  frame.style.transform = s < 1 ? `scale(${s})` : "";
+  frame.dataset.scale = String(+s.toFixed(3));
+}
+if (typeof ResizeObserver === "function") new ResizeObserver(fitViserFrame).observe($("viser-frame").parentElement);
+
+// ---- 3-D view: maximised over the chart area, or in its grid cell ----
+function setViserMaximized(on) {
+  $("viser-panel").classList.toggle("maximized", on);
+  const b = $("viser-maximize");
+  b.setAttribute("aria-pressed", String(on));
+  b.textContent = on ? "restore" : "maximise";
+}
+$("viser-maximize").addEventListener("click", () => setViserMaximized(!$("viser-panel").classList.contains("maximized")));
+document.addEventListener("keydown", (ev) => {
+  if (ev.key === "Escape" && $("viser-panel").classList.contains("maximized")) setViserMaximized(false);
+});
+
+/** The drawn deflection factor of the 3-D view (GET /api/state view). */
+function showViewFactor(v) {
+  const el = $("viser-exaggeration");
+  if (!v || typeof v.exaggeration !== "number" || !Number.isFinite(v.exaggeration)) {
+    el.textContent = "–";
+    delete el.dataset.auto;
+    return;
+  }
+  const auto = !!v.exaggeration_auto;
+  el.textContent = `deflection ×${+v.exaggeration.toFixed(1)} ${auto ? "auto" : "manual"}`;
+  el.dataset.auto = String(auto);
+  el.dataset.factor = String(v.exaggeration);
+}
 
 /** True when WebGL is rendered in software (SwiftShader, llvmpipe, ...): no GPU. */
 function softwareWebGL() {

@@ -4,7 +4,8 @@ import test from "node:test";
 import assert from "node:assert/strict";
 import { SampleRing, lowerBound } from "../js/ring.js";
 import { parseFrame } from "../js/stream.js";
-import { errorMessage } from "../js/api.js";
+import { errorMessage, fieldErrors } from "../js/api.js";
+import { formatGain } from "../js/controls.js";
 import { Dashboard, STORED_CHANNELS, NIS_BOUNDS, BREAK_PERIODS } from "../js/charts.js";
 
 test("ring keeps the newest samples contiguous across wrap-around", () => {
@@ -268,4 +269,25 @@ test("breaks: short jumps only when the server said so, holes inside a frame, co
   d.ingest(wireFrame(1, 101, 1));
   assert.equal(count(d), 0);
   assert.equal(d.ring.size, 100);
+});
+
+test("fieldErrors lists every bad field of an error body (issue 10)", () => {
+  const body = { error: { status: 422, kind: "validation", message: "invalid request: ...", errors: [
+    { field: "K", message: "Input should be less than or equal to 20, got 25 (K: modal damping gain, in [0, 20] 1/s)" },
+    { field: "gauge_hz", message: "Input should be less than or equal to 2, got 3" },
+    { field: "", message: "a JSON body is required" },
+  ] } };
+  assert.deepEqual(fieldErrors(body).map((e) => e.field), ["K", "gauge_hz", ""]);
+  assert.match(fieldErrors(body)[0].message, /\[0, 20\]/);
+  assert.deepEqual(fieldErrors({ detail: [{ loc: ["body", "P"], msg: "too big" }] }), [{ field: "P", message: "too big" }]);
+  assert.deepEqual(fieldErrors({ error: { status: 409, message: "running" } }), []);
+  assert.deepEqual(fieldErrors(null), []);
+  assert.deepEqual(fieldErrors("text"), []);
+});
+
+test("formatGain: what the box shows is what the slider gets", () => {
+  assert.equal(formatGain(10), "10");
+  assert.equal(formatGain(12.345678), "12.3457");
+  assert.equal(formatGain(0.05), "0.05");
+  assert.equal(Number(formatGain(5.5)), 5.5);
 });
