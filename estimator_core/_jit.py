@@ -16,17 +16,25 @@ from numba import njit as _numba_njit
 _PACKAGES = ("estimator_core", "rig_emulator")
 
 
+def source_hash(extra: tuple[str, ...] = ()) -> str:
+    """Hash (name and content) of every module that holds kernels -- the .py files of
+    estimator_core and rig_emulator -- and of the ``extra`` files (paths relative to the
+    repository root). The numba cache key and, with the figures module, the stamp of
+    docs/figures.json (``server.figures.stamp_hash``)."""
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    paths = [p for pkg in _PACKAGES for p in sorted((root / pkg).glob("*.py"))]
+    for path in paths + [root / e for e in extra]:
+        h.update(path.name.encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()[:16]
+
+
 def _kernel_source_hash() -> str:
     """Hash of every module that holds kernels. Numba's cache checks only the source file of
     the function it caches, so an edited callee in another module would leave its callers'
     cached machine code stale; keying the cache directory by all kernel sources avoids that."""
-    root = Path(__file__).resolve().parents[1]
-    h = hashlib.sha256()
-    for pkg in _PACKAGES:
-        for path in sorted((root / pkg).glob("*.py")):
-            h.update(path.name.encode())
-            h.update(path.read_bytes())
-    return h.hexdigest()[:16]
+    return source_hash()
 
 
 def _configure_cache() -> None:

@@ -1,5 +1,5 @@
 """The ``flexrig`` command line: ``modes``, ``simulate``, ``stability-map``, ``compare-models``,
-``bench``, ``serve``.
+``bench``, ``figures``, ``serve``.
 
 Every subcommand validates all of its arguments before it runs anything (and before it creates a
 ``--record`` file); a bad argument prints one message to stderr and exits with code 2.  With
@@ -198,6 +198,23 @@ def _xy(point: tuple[float, float]) -> str:
     return f"{point[0]:g},{point[1]:g}"
 
 
+def _gains_help() -> str:
+    """``--gains`` help from the controller's own bounds and mode defaults (never copied)."""
+    from estimator_core.controller import D_BOUNDS, P_BOUNDS, ControllerParameters
+
+    paper, both = (ControllerParameters.for_mode(m) for m in ("paper", "paper+damping"))
+    return (f"PD gains in s^-2,s^-1, validated in P in [{P_BOUNDS[0]:g}, {P_BOUNDS[1]:g}] and "
+            f"D in [{D_BOUNDS[0]:g}, {D_BOUNDS[1]:g}] (defaults: paper {paper.P:g},{paper.D:g};"
+            f" paper+damping {both.P:g},{both.D:g})")
+
+
+def _damping_gain_help() -> str:
+    from estimator_core.controller import K_BOUNDS, ControllerParameters
+
+    return (f"modal damping gain K in s^-1, added to 2 zeta_1 omega_1, in [{K_BOUNDS[0]:g}, "
+            f"{K_BOUNDS[1]:g}] (default {ControllerParameters.for_mode('damping').K:g})")
+
+
 def _add_json(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true",
                         help="print exactly one JSON object on stdout (non-finite numbers -> null)")
@@ -295,10 +312,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_value(g, "--controller", choices=CONTROLLER_MODES, default=None,
                help="off (default), paper (PD (18) + G_c (19)), damping (modal damping of the "
                     "first mode), paper+damping")
-    _add_value(g, "--gains", type=_gains, default=None, metavar="P,D",
-               help="PD gains in s^-2,s^-1 (defaults: paper 5,20; paper+damping 10,10)")
+    _add_value(g, "--gains", type=_gains, default=None, metavar="P,D", help=_gains_help())
     _add_value(g, "--damping-gain", type=_finite, default=None, metavar="K",
-               help="modal damping gain K in s^-1, added to 2 zeta_1 omega_1 (default 6)")
+               help=_damping_gain_help())
+    g.add_argument("--allow-unstable-gains", action="store_true",
+                   help="accept --gains outside the validated (stable) box, up to 200; the "
+                        "run reports a warning (e.g. the paper's own 5,20 self-excites here)")
     _add_value(g, "--shaper", choices=SHAPER_KINDS, default="none",
                help="input shaping of the feedforward's path parameter: none, zv, zvd")
     g.add_argument("--no-compensation", action="store_true",
@@ -318,18 +337,31 @@ def build_parser() -> argparse.ArgumentParser:
     _add_json(p)
     p.set_defaults(func=_cmd_simulate, _parser=p)
 
+    from rig_emulator.closedloop import REST_DURATION_S, REST_SEEDS, STABILITY_D, STABILITY_P
+
+    grid = (f"P in {{{', '.join(f'{v:g}' for v in STABILITY_P)}}} s^-2 x D in "
+            f"{{{', '.join(f'{v:g}' for v in STABILITY_D)}}} s^-1")
     p = sub.add_parser("stability-map", help="PD gain map of the end-effector controller",
                        description="Closed-loop runs of the default line (truth n_e = 6, servo "
                                    "drives, default sensors, estimator n_e = 1 in the loop) for "
-                                   "P in {1, 5, 10, 20} s^-2 x D in {5, 10, 20, 40} s^-1: stable "
-                                   "or not, tracking rms, residual, largest corrections; and the "
-                                   "mode's default gains without G_c.")
+                                   f"{grid}, each also started at rest at home on "
+                                   f"{len(REST_SEEDS)} seeds: stable or not, tracking rms, "
+                                   "residual, largest corrections; and the mode's default "
+                                   "gains without G_c. Stable: finite, never saturated, the "
+                                   "error decays after the motion, no 2 s-window maximum "
+                                   "above 0.5 mm exceeds an earlier one by more than 5 %, and "
+                                   "at rest the tip stays within 0.5 mm.")
     _add_value(p, "--controller", choices=("paper", "paper+damping"), default="paper",
                help="controller mode of the map (default paper)")
     _add_value(p, "--seed", type=_seed, default=0, metavar="S",
                help="seed of the sensor noise (default 0)")
     _add_value(p, "--settle-hold", type=_non_negative, default=20.0, metavar="S",
                help="hold after the motion over which stability is judged (default 20 s)")
+    _add_value(p, "--rest-s", type=_non_negative, default=REST_DURATION_S, metavar="S",
+               help=f"duration of each at-rest check (default {REST_DURATION_S:g} s; 0 leaves "
+                    "the at-rest checks out)")
+    _add_value(p, "--rest-seeds", type=_seed, default=len(REST_SEEDS), metavar="N",
+               help=f"number of at-rest checks, seeds 0..N-1 (default {len(REST_SEEDS)})")
     _add_json(p)
     p.set_defaults(func=_cmd_stability_map, _parser=p)
 
@@ -351,6 +383,27 @@ def build_parser() -> argparse.ArgumentParser:
                help="timed batches per measurement, integer >= 1 (default 500)")
     _add_json(p)
     p.set_defaults(func=_cmd_bench, _parser=p)
+
+    p = sub.add_parser("figures", help="compute every figure the README states, pin them in "
+                                       "docs/figures.json and render the README's tables",
+                       description="Run every measurement the README states (groups: "
+                                   "model, fig3, openloop, estimator, filterpy, controller, "
+                                   "stability, at-rest, bench; the whole set takes tens of "
+                                   "minutes), write docs/figures.json stamped with a hash of "
+                                   "the numerical sources and render the README's marked "
+                                   "tables from it. --check recomputes and compares instead "
+                                   "(exit code 1 and a table of what moved beyond its "
+                                   "tolerance; timings are reported, not compared).")
+    p.add_argument("--check", action="store_true",
+                   help="recompute and compare with docs/figures.json; writes nothing")
+    p.add_argument("--render", action="store_true",
+                   help="only render the README's marked sections from docs/figures.json as it "
+                        "is (no computation)")
+    _add_value(p, "--only", type=_figure_groups, default=None, metavar="GROUP,...",
+               help="only these groups (comma-separated); the others stay as they are in the "
+                    "file")
+    _add_json(p)
+    p.set_defaults(func=_cmd_figures, _parser=p)
 
     p = sub.add_parser("serve", help="live dashboard: the emulated rig in real time with REST "
                                      "API, telemetry WebSocket and 3D view",
@@ -464,6 +517,7 @@ def _trajectory_from_args(args: argparse.Namespace):
             traj = PointToPointTrajectory(waypoints=opts["waypoints"],
                                           duration=opts["duration"], hold_before=hold,
                                           hold_after=hold)
+        _check_rest_poses(kind, traj)
         validate_trajectory(RigParameters(), traj)
     except ValueError as err:  # TrajectoryError, KinematicsError, ParameterError
         _fail(args, f"invalid {kind} trajectory: {err}")
@@ -473,6 +527,26 @@ def _trajectory_from_args(args: argparse.Namespace):
                       else list(value) if isinstance(value, tuple) else value)
     echo["total_duration_s"] = traj.total_duration
     return traj, echo
+
+
+def _check_rest_poses(kind: str, traj) -> None:
+    """The poses the motion rests at (start, end, every waypoint) first, as the API does: an
+    unreachable end point is reported as unreachable, not as the first sample on the way to
+    it that comes too close to a singularity. Raises KinematicsError naming the option."""
+    from estimator_core.kinematics import KinematicsError, inverse_kinematics
+
+    if kind == "line":
+        poses = [("--start", traj.start_point), ("--end", traj.end_point)]
+    elif kind == "circle":
+        poses = [("the circle's first point (--center, --radius)", traj.start_point)]
+    else:
+        poses = [(f"waypoint {i + 1} of --waypoints", p) for i, p in enumerate(traj.waypoints)]
+    rig = RigParameters()
+    for name, point in poses:
+        try:
+            inverse_kinematics(rig, np.asarray(point, dtype=float))
+        except KinematicsError as err:
+            raise KinematicsError(f"{name}: {err}") from err
 
 
 def _check_record_path(args: argparse.Namespace) -> Path | None:
@@ -579,6 +653,8 @@ def _controller_params(args: argparse.Namespace, mode: str):
         overrides["P"], overrides["D"] = args.gains
     if args.damping_gain is not None:
         overrides["K"] = args.damping_gain
+    if args.allow_unstable_gains:
+        overrides["allow_unstable"] = True
     try:
         params = ControllerParameters.for_mode(mode, **overrides)
     except ValueError as err:  # ParameterError
@@ -590,7 +666,10 @@ def _controller_params(args: argparse.Namespace, mode: str):
             "highpass_hz": {"gauge": params.highpass.gauge_hz,
                             "velocity_error": params.highpass.velocity_error_hz,
                             "acceleration": params.highpass.acceleration_hz},
-            "settle_hold_s": args.settle_hold}
+            "settle_hold_s": args.settle_hold,
+            "allow_unstable": params.allow_unstable, "warning": params.warning}
+    if params.warning is not None:
+        print(f"flexrig: warning: {params.warning}", file=sys.stderr)
     return params, echo
 
 
@@ -615,6 +694,8 @@ def _closed_loop_result(trajectory, config, params, ctrl, mode, args):
     result["controller"] = mode
     result["shaper"] = args.shaper
     result["wall_s"] = loop["wall_s"]
+    # simulated seconds of the whole run (the settling hold included) per wall second of it
+    result["simulated_s"] = float(run.t[-1] - run.t[0])
     result["real_time_factor"] = loop["real_time_factor"]
     return result, run, estimated
 
@@ -714,18 +795,21 @@ def _cmd_stability_map(args: argparse.Namespace) -> int:
         _fail(args, f"--settle-hold must be >= 4 s to judge the decay, got {args.settle_hold}")
     cfg = ClosedLoopConfig(controller=ControllerParameters.for_mode(args.controller),
                            mode=args.controller)
+    rest_seeds = tuple(range(args.rest_seeds)) if args.rest_s > 0 else ()
     with _stdout_to_stderr(args.json):
-        result = stability_map(default_line(), cfg, seed=args.seed, hold=args.settle_hold)
+        result = stability_map(default_line(), cfg, seed=args.seed, hold=args.settle_hold,
+                               rest_seeds=rest_seeds, rest_s=args.rest_s or 60.0)
 
     def text(r: dict) -> None:
         print(f"stability map, controller {r['mode']}, seed {r['seed']}, hold {r['hold_s']} s")
         print(f"  {'P':>5} {'D':>5}  {'stable':>6}  {'rms mm':>8}  {'resid mm':>9}  "
-              f"{'corr mm':>8}")
+              f"{'corr mm':>8}  {'rest mm':>8}")
         for row in r["grid"] + [r["without_compensation"]]:
             tag = "" if row["compensation"] else "  (without G_c)"
+            rest = "-" if row["rest_max_mm"] is None else f"{row['rest_max_mm']:.3f}"
             print(f"  {row['P']:>5g} {row['D']:>5g}  {str(row['stable']):>6}  "
                   f"{row['tracking_rms_mm']:>8.2f}  {row['residual_mm']:>9.2f}  "
-                  f"{row['correction_max_mm']:>8.2f}{tag}")
+                  f"{row['correction_max_mm']:>8.2f}  {rest:>8}{tag}")
 
     _emit(args, result, text)
     return 0
@@ -760,6 +844,34 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
     _emit(args, result, text)
     return 0
+
+
+def _figure_groups(text: str) -> tuple[str, ...]:
+    from server.figures import parse_groups
+
+    try:
+        return parse_groups(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def _cmd_figures(args: argparse.Namespace) -> int:
+    from server import figures
+
+    def progress(message: str) -> None:
+        print(f"figures: {message}", file=sys.stderr, flush=True)
+
+    if args.render and (args.check or args.only):
+        _fail(args, "--render renders the file as it is: it takes no --check or --only")
+    with _stdout_to_stderr(args.json):
+        code, summary = figures.run(args.only, args.check, progress, render_only=args.render)
+    if args.json:
+        print(json.dumps(_jsonable({k: v for k, v in summary.items()
+                                    if k not in ("text", "timings_text")}), indent=2,
+                         allow_nan=False))
+    else:
+        figures.print_summary(code, summary)
+    return code
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:

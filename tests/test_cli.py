@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -11,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from estimator_core.controller import D_BOUNDS
 from server.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
@@ -22,6 +24,9 @@ METRIC_KEYS = {"duration_s", "steps", "tracking_error_rms_mm", "tracking_error_m
 RECORD_COLUMNS = ["t", "s1_cmd", "s2_cmd", "s1", "s2", "ee_x_des", "ee_y_des", "ee_x_true",
                   "ee_y_true", "kappa1_true", "kappa2_true", "kappa3_true", "kappa1_meas",
                   "kappa2_meas", "kappa3_meas"]
+
+
+CLASS_NAME = re.compile(r"\b[A-Z][a-z]+(?:[A-Z][a-z]*)+\b")  # LineTrajectory, TrajectoryPlan
 
 
 def run_json(capsys, *argv: str) -> dict:
@@ -171,7 +176,12 @@ def test_simulate_text_output(capsys):
     (["simulate", "--controller", "pid"], ["--controller", "paper+damping"]),
     (["simulate", "--controller", "paper", "--gains", "5"], ["--gains", "P,D"]),
     (["simulate", "--controller", "paper", "--gains", "100,20"], ["P", "[5, 20]"]),
-    (["simulate", "--controller", "paper", "--gains", "5,-1"], ["D", "[5, 20]"]),
+    (["simulate", "--controller", "paper", "--gains", "5,-1"],
+     ["D", f"[{D_BOUNDS[0]:g}, {D_BOUNDS[1]:g}]"]),
+    # the paper's own gains self-excite on this rig (issue 10): only with the explicit flag
+    (["simulate", "--controller", "paper", "--gains", "5,20"], ["D", "allow-unstable-gains"]),
+    (["simulate", "--controller", "paper", "--gains", "5,500", "--allow-unstable-gains"],
+     ["D", "[0, 200]"]),
     (["simulate", "--controller", "damping", "--damping-gain", "-1"], ["K", "[0, 20]"]),
     (["simulate", "--controller", "damping", "--damping-gain", "nan"], ["--damping-gain",
                                                                         "finite"]),
@@ -185,12 +195,19 @@ def test_simulate_text_output(capsys):
     (["simulate", "--trajectory", "p2p", "--waypoints", "0.4,0.8"], ["--waypoints", "two"]),
     (["simulate", "--trajectory", "p2p", "--waypoints", "0.4,0.8;0.5,x"],
      ["--waypoints", "waypoint 2", "X,Y"]),
-    (["simulate", "--start", "0.4,0.8", "--end", "0.4,0.8"], ["zero length"]),
+    (["simulate", "--start", "0.4,0.8", "--end", "0.4,0.8"],
+     ["a line needs an end point different from its start", "(0.4, 0.8) m"]),
+    # an unreachable end point is unreachable (as in the API), not the singularity the line
+    # passes on its way there (issue 10)
+    (["simulate", "--end", "0.55,1.5"], ["--end", "unreachable", "exceeds L"]),
+    (["simulate", "--end", "0.40,0.84"], ["--end", "unreachable", "joint height"]),
+    (["simulate", "--trajectory", "p2p", "--waypoints", "0.4,0.8;0.4,1.3"],
+     ["waypoint 2 of --waypoints", "unreachable"]),
     (["simulate", "--start", "-0.1,0.8"], ["stroke"]),
     (["simulate", "--end", "0.9,0.9"], ["line trajectory", "end-effector"]),
     (["simulate", "--duration", "0.05"], ["velocity limit", "longer duration"]),
     (["compare-models", "--duration", "0"], ["--duration", "> 0"]),
-    (["compare-models", "--end", "2,2"], ["line trajectory", "infeasible"]),
+    (["compare-models", "--end", "2,2"], ["line trajectory", "--end", "unreachable"]),
     (["bench", "--repeats", "0"], ["--repeats", ">= 1"]),
     (["simulate", "--bogus"], ["unrecognized", "--bogus"]),
     ([], ["COMMAND"]),
@@ -203,6 +220,7 @@ def test_validation_errors_exit_2_with_message(capsys, tmp_path, argv, expected)
     assert "error" in message
     for word in expected:
         assert word in message, message
+    assert not CLASS_NAME.search(message), message  # plain words, no internal class names
     assert not record.exists()
     assert list(tmp_path.iterdir()) == []
 
@@ -366,3 +384,61 @@ def test_controller_off_is_the_open_loop_run(capsys):
     zv = run_json(capsys, "simulate", *SHORT, *FAST, "--shaper", "zv")
     assert zv["shaper"] == "zv"
     assert zv["overshoot_mm"] < 0.05 * off["overshoot_mm"]
+
+
+# ----------------------------------------------------------------------------- issue 10
+
+
+def test_gains_help_names_the_controllers_bounds(capsys, monkeypatch):
+    """The --gains help is derived from P_BOUNDS, D_BOUNDS (and the modes' defaults), never
+    copied: changed bounds show in the help."""
+    from estimator_core import controller
+
+    p_box = (controller.P_BOUNDS[0] - 0.75, controller.P_BOUNDS[1] + 0.25)
+    d_box = (controller.D_BOUNDS[0] - 0.5, controller.D_BOUNDS[1] + 0.125)
+    monkeypatch.setattr(controller, "P_BOUNDS", p_box)
+    monkeypatch.setattr(controller, "D_BOUNDS", d_box)
+    assert main(["simulate", "--help"]) == 0
+    out = " ".join(capsys.readouterr().out.split())  # argparse wraps the help
+    assert f"P in [{p_box[0]:g}, {p_box[1]:g}] and D in [{d_box[0]:g}, {d_box[1]:g}]" in out
+    paper, both = (controller.ControllerParameters.for_mode(m) for m in ("paper",
+                                                                         "paper+damping"))
+    assert f"paper {paper.P:g},{paper.D:g}; paper+damping {both.P:g},{both.D:g}" in out
+    k = controller.K_BOUNDS
+    assert f"in [{k[0]:g}, {k[1]:g}] (default {controller.ControllerParameters().K:g})" in out
+
+
+def test_real_time_factor_counts_the_whole_run_with_its_settling_hold(capsys):
+    r = run_json(capsys, "simulate", *SHORT, "--drives", "ideal", "--sensors", "clean",
+                 "--settle-hold", "0.5")
+    assert r["duration_s"] == pytest.approx(0.9, abs=1e-9)  # the trajectory: holds + motion
+    assert r["simulated_s"] == pytest.approx(r["duration_s"] + 0.5, abs=1e-9)
+    assert r["real_time_factor"] == pytest.approx(r["simulated_s"] / r["wall_s"], rel=1e-9)
+    readme = (REPO / "README.md").read_text()
+    assert "`real_time_factor` (`simulated_s / wall_s`" in readme  # the text says the same
+
+
+def test_plot_has_equal_axes_paths_and_the_fig_4b_curvature_panel(capsys, tmp_path,
+                                                                 monkeypatch):
+    import server.plots as plots
+
+    figures = []
+    original = plots.estimation_figure
+
+    def keep(estimated):
+        figures.append(original(estimated))
+        return figures[-1]
+
+    monkeypatch.setattr(plots, "estimation_figure", keep)
+    png = tmp_path / "fig.png"
+    run_json(capsys, "simulate", *SHORT, *FAST, "--plot", str(png))
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    (fig,) = figures
+    curvature, start, _, paths = fig.axes[:4]
+    assert "curvature at the middle gauge" in curvature.get_title()
+    assert "Fig. 4b" in curvature.get_title() and "Fig. 4a" in start.get_title()
+    assert paths.get_aspect() == 1.0 and paths.get_adjustable() == "datalim"
+    # as drawn: one metre is as long along x as along y
+    box = paths.get_window_extent()
+    (x0, x1), (y0, y1) = paths.get_xlim(), paths.get_ylim()
+    assert (x1 - x0) / box.width == pytest.approx((y1 - y0) / box.height, rel=1e-3)

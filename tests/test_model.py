@@ -215,3 +215,34 @@ def test_equations_of_motion_match_lagrange_on_independent_kinetic_energy(family
     undamped = c._replace(K_ee=np.zeros_like(c.K_ee), D_ee=np.zeros_like(c.D_ee))
     np.testing.assert_allclose(model.force_vector(q, qd, undamped), f_lagrange, rtol=1e-4,
                                atol=1e-6)
+
+
+_CLAMPED4 = modal_basis(RIG, "clamped", 4)
+
+
+@settings(max_examples=60, deadline=None)
+@given(s1=st.floats(-0.3, 0.3), s2=st.floats(-0.3, 0.3), qe=st.floats(0.0, 0.05),
+       seed=st.integers(0, 2**31 - 1), family=st.sampled_from(["pinned", "clamped"]))
+def test_tangent_basis_is_the_qr_of_the_constraint_jacobian(s1, s2, qe, seed, family):
+    """(4): C^T = [Q_c J_c] [R_c; 0], so C J_c = 0, J_c^T J_c = I, Q_c^T Q_c = I,
+    Q_c^T J_c = 0, C^T = Q_c R_c with R_c upper triangular, at poses over the workspace and
+    deformed states, for both families (clamped: C depends on q_e)."""
+    basis = _CLAMPED4 if family == "clamped" else _PINNED6
+    st_ = _workspace_state(basis, s1, s2, qe, np.random.default_rng(seed))
+    if st_ is None:
+        return
+    q = st_[0]
+    C = model.constraint_jacobian(q, basis.constants)
+    Qc, Jc, Rc = model.tangent_basis(q, basis.constants)
+    f = q.size
+    assert Qc.shape == (f, 2) and Jc.shape == (f, f - 2) and Rc.shape == (2, 2)
+    scale = np.abs(C).max()
+    np.testing.assert_allclose(C @ Jc, 0.0, atol=1e-13 * scale)
+    np.testing.assert_allclose(Jc.T @ Jc, np.eye(f - 2), atol=1e-13)
+    np.testing.assert_allclose(Qc.T @ Qc, np.eye(2), atol=1e-13)
+    np.testing.assert_allclose(Qc.T @ Jc, 0.0, atol=1e-13)
+    np.testing.assert_allclose(Qc @ Rc, C.T, atol=1e-13 * scale)
+    assert Rc[1, 0] == 0.0
+    assert abs(Rc[0, 0]) > 1e-6 * scale and abs(Rc[1, 1]) > 1e-6 * scale  # C has full rank
+    if family == "clamped":  # the projection mixes alpha_1 and q_e
+        assert np.max(np.abs(Jc[0])) > 1e-3
