@@ -28,8 +28,9 @@ COPY --from=web /app/web/node_modules ./web/node_modules
 # install steps (python)
 RUN python -m pip install --upgrade pip && python -m pip install -e .
 # end install steps (python)
-# the numba cache (.numba_cache/ beside the packages) must be writable by the service user
-RUN mkdir -p /app/.numba_cache && chown -R flexrig:flexrig /app
+# the numba cache and the modal bases (.numba_cache/, .setup_cache/ beside the packages) must
+# be writable by the service user
+RUN mkdir -p /app/.numba_cache /app/.setup_cache && chown -R flexrig:flexrig /app
 USER flexrig
 EXPOSE 8000 8080
 HEALTHCHECK --interval=10s --timeout=3s --start-period=300s \

@@ -13,12 +13,16 @@ Both are mass-normalised with respect to the full generalised mass (beam, m_E, J
 
 from __future__ import annotations
 
+import functools
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Literal, NamedTuple
 
 import numpy as np
 import scipy.linalg as sla
 
+from . import _setup_cache
 from .beam_fe import BeamModel
 from .params import ParameterError, RigParameters
 
@@ -132,14 +136,113 @@ class ModalBasis:
         return self.shape(positions, 2)
 
 
-def modal_basis(rig: RigParameters, family: str = "pinned", n_modes: int = 1,
-                beam: BeamModel | None = None) -> ModalBasis:
-    """Build the reduced model of the long link; 1 <= n_modes <= 10."""
+def _check(family: str, n_modes) -> int:
     if family not in MODE_FAMILIES:
         raise ParameterError(f"mode family must be one of {MODE_FAMILIES}, got {family!r}")
     if not isinstance(n_modes, (int, np.integer)) or not 1 <= n_modes <= MAX_MODES:
         raise ParameterError(f"n_modes must be an integer in [1, {MAX_MODES}], got {n_modes!r}")
-    n_modes = int(n_modes)
+    return int(n_modes)
+
+
+# the modules whose code computes a basis: the disk cache's directory is keyed by their hash
+_SOURCES = ("modes.py", "beam_fe.py", "params.py")
+_MEMO: OrderedDict[tuple, ModalBasis] = OrderedDict()
+_MEMO_SIZE = 32  # configurations kept in a process (~50 kB each, the beams shared)
+_MEMO_LOCK = threading.Lock()  # a second thread asking for the same config waits for it
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
+@functools.lru_cache(maxsize=8)
+def _shared_beam(rig: RigParameters) -> BeamModel:
+    beam = BeamModel(rig)
+    for name in ("K", "M_beam", "M_translational", "M"):
+        _read_only(getattr(beam, name))
+    return beam
+
+
+def _frozen(basis: ModalBasis) -> ModalBasis:
+    """``basis`` with every array read-only (it is shared by every caller of the config)."""
+    _read_only(basis.Phi)
+    _read_only(basis.family_omegas)
+    for v in basis.constants:
+        if isinstance(v, np.ndarray):
+            _read_only(v)
+    return basis
+
+
+def _digest(rig: RigParameters, family: str, n_modes: int) -> str:
+    return _setup_cache.key_digest("modal_basis", repr(rig), family, n_modes,
+                                   _setup_cache.blas_environment())
+
+
+def _load_basis(rig: RigParameters, family: str, n_modes: int) -> ModalBasis | None:
+    data = _setup_cache.load(_SOURCES, _digest(rig, family, n_modes))
+    if data is None:
+        return None
+    beam = _shared_beam(rig)
+    try:
+        values = {}
+        for name in ModelConstants._fields:
+            a = data[f"c_{name}"]
+            values[name] = float(a) if a.ndim == 0 else np.ascontiguousarray(a)
+        Phi = np.ascontiguousarray(data["Phi"])
+        omegas = np.ascontiguousarray(data["family_omegas"])
+        ok = (Phi.shape == (beam.n_dof, n_modes) and omegas.shape == (n_modes,)
+              and all(np.all(np.isfinite(data[k])) for k in data))
+        if not ok:
+            return None
+        return _frozen(ModalBasis(rig=rig, family=family, n_modes=n_modes, Phi=Phi,
+                                  family_omegas=omegas,
+                                  omega_1_locked=float(data["omega_1_locked"]),
+                                  beta=float(data["beta"]), beam=beam,
+                                  constants=ModelConstants(**values)))
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def _save_basis(basis: ModalBasis) -> None:
+    arrays = {"Phi": basis.Phi, "family_omegas": basis.family_omegas,
+              "omega_1_locked": np.float64(basis.omega_1_locked),
+              "beta": np.float64(basis.beta)}
+    for name, v in zip(ModelConstants._fields, basis.constants, strict=True):
+        arrays[f"c_{name}"] = np.asarray(v, dtype=np.float64)
+    _setup_cache.save(_SOURCES, _digest(basis.rig, basis.family, basis.n_modes), arrays)
+
+
+def modal_basis(rig: RigParameters, family: str = "pinned", n_modes: int = 1,
+                beam: BeamModel | None = None) -> ModalBasis:
+    """The reduced model of the long link; 1 <= n_modes <= 10.
+
+    Computed once per configuration (rig parameters, family, n_modes) and shared: memoised in
+    the process and cached on disk (:mod:`estimator_core._setup_cache`), so its arrays are
+    read-only. With ``beam`` given it is built from that beam (not shared, arrays still
+    read-only); :func:`compute_modal_basis` always computes a private, writable one."""
+    n_modes = _check(family, n_modes)
+    if beam is not None:
+        return _frozen(compute_modal_basis(rig, family, n_modes, beam))
+    key = (rig, family, n_modes)
+    with _MEMO_LOCK:
+        basis = _MEMO.get(key)
+        if basis is None:
+            basis = _load_basis(rig, family, n_modes)
+            if basis is None:
+                basis = _frozen(compute_modal_basis(rig, family, n_modes, _shared_beam(rig)))
+                _save_basis(basis)
+            _MEMO[key] = basis
+            while len(_MEMO) > _MEMO_SIZE:
+                _MEMO.popitem(last=False)
+        _MEMO.move_to_end(key)
+    return basis
+
+
+def compute_modal_basis(rig: RigParameters, family: str = "pinned", n_modes: int = 1,
+                        beam: BeamModel | None = None) -> ModalBasis:
+    """Build the reduced model of the long link (no cache); 1 <= n_modes <= 10."""
+    n_modes = _check(family, n_modes)
     beam = beam or BeamModel(rig)
     omegas, Phi = _family_eigenmodes(beam, family, n_modes)
     omega_1 = (omegas[0] if family == "pinned"

@@ -99,27 +99,56 @@ def holds_array(ty):
         return True
     return isinstance(ty, types.BaseTuple) and any(holds_array(t) for t in ty.types)
 
+def cached_return_types(disp):
+    # return types of the versions of disp in the numba cache that this very source would load
+    # (the index key holds the signature, the target and the function's bytecode hash)
+    cache = getattr(disp, "_cache", None)
+    index = getattr(cache, "_cache_file", None)
+    if index is None:
+        return []
+    codegen = disp.targetctx.codegen()
+    found = []
+    for key in index._load_index():  # empty when the source file's stamp changed
+        if key != cache._index_key(key[0], codegen):
+            continue
+        cres = cache.load_overload(key[0], disp.targetctx)
+        if cres is not None:
+            found.append(cres.signature.return_type)
+    return found
+
 out = {}
 for module, name in json.loads(sys.argv[1]):
     disp = getattr(importlib.import_module(module), name)
-    out[name] = [str(c.signature.return_type) for c in disp.overloads.values()
-                 if holds_array(c.signature.return_type)] + ([] if disp.overloads else [None])
+    types_ = [c.signature.return_type for c in disp.overloads.values()]
+    if not types_:  # typed when its caller was compiled, in an earlier process
+        types_ = cached_return_types(disp)
+    out[name] = [str(t) for t in types_ if holds_array(t)] + ([] if types_ else [None])
 print(json.dumps(out))
 """
 
 
-@pytest.mark.skipif(os.environ.get("NUMBA_DISABLE_JIT") == "1", reason="needs compiled code")
-def test_kernels_below_borrowing_entries_return_no_arrays(tmp_path):
-    # a fresh numba cache, so that every kernel is compiled (cached entry points would carry
-    # their callees' code without compiling, and hence without typing, them)
-    kernels = _kernels()
-    reach = sorted(_reachable(kernels))
-    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
+def _probe(kernels, reach, env) -> dict:
     proc = subprocess.run([sys.executable, "-c", _PROBE,
                            json.dumps([[kernels[n][0], n] for n in reach])],
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.skipif(os.environ.get("NUMBA_DISABLE_JIT") == "1", reason="needs compiled code")
+def test_kernels_below_borrowing_entries_return_no_arrays(tmp_path):
+    # The run uses the project's numba cache. A kernel compiled (hence typed) in the run has
+    # its versions in ``overloads``; entry points loaded from the cache carry their callees'
+    # code without typing them, so those callees' return types are read from their own cache
+    # entries, which numba wrote when it typed and compiled them below a caller (same source:
+    # the cache directory is keyed by every kernel module, each entry by the bytecode). If
+    # kernels are missing from both (a cache entry invalidated by a touched file), the run is
+    # repeated on a fresh cache, where every kernel is compiled.
+    kernels = _kernels()
+    reach = sorted(_reachable(kernels))
+    result = _probe(kernels, reach, dict(os.environ))
+    if sum(None in r for r in result.values()) > 2:
+        result = _probe(kernels, reach, dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path)))
     never_compiled = sorted(n for n, r in result.items() if None in r)
     offenders = {n: r for n, r in result.items() if r and None not in r}
     assert len(never_compiled) <= 2, f"reachable kernels the run never compiled: {never_compiled}"

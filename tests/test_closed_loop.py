@@ -16,9 +16,14 @@ import pytest
 from estimator_core.controller import ControllerParameters
 from estimator_core.params import RigParameters
 from estimator_core.trajectories import default_line, feedforward
-from rig_emulator.closedloop import ClosedLoopConfig, simulate_closed_loop
+from rig_emulator.closedloop import (
+    GROWTH_TOLERANCE,
+    ClosedLoopConfig,
+    post_motion_growth,
+    simulate_closed_loop,
+)
 from rig_emulator.emulator import EmulatorConfig
-from rig_emulator.openloop import held_commands, simulate_open_loop
+from rig_emulator.openloop import held_commands
 
 RIG = RigParameters()
 LINE = default_line()
@@ -59,6 +64,7 @@ def closed(mode: str, seed: int = 0, shaper: str = "none", ee_mass_scale: float 
             corr_zero=not np.any(run.corr),
             total_max=np.abs(total).max(axis=(0, 2)),  # (s, s', s'') of feedforward + correction
             clamp_error=float(np.abs(applied - total).max()),
+            growth=post_motion_growth(run),
             err_first_s=float(np.max(err[(run.t >= t_end) & (run.t < t_end + 1.0)])),
             err_last_s=float(np.max(err[run.t >= run.t[-1] - 1.0])))
         m = _RUNS[key].m
@@ -104,9 +110,9 @@ def test_off_truth_does_not_depend_on_the_seed():
     _assert_stable(a)
 
 
-def test_off_reproduces_the_open_loop():
+def test_off_reproduces_the_open_loop(default_line_open_loop):
     r = closed("off", 0)
-    ol = simulate_open_loop(LINE, EmulatorConfig(), np.random.default_rng(0))
+    ol = default_line_open_loop  # simulate_open_loop(LINE, EmulatorConfig(), rng(0)), shared
     n = ol.ee_true.shape[0]
     assert n == r.n_trajectory + 1
     assert np.max(np.abs(r.ee_true[:n] - ol.ee_true)) <= 1e-12
@@ -124,6 +130,9 @@ def test_paper_gains_are_stable():
     print(f"paper: max error first 1 s after the motion {r.err_first_s * 1e3:.2f} mm, "
           f"last 1 s {r.err_last_s * 1e3:.2f} mm")
     assert r.err_last_s < r.err_first_s
+    # and it does not grow back: no 2 s-window maximum above 0.5 mm exceeds an earlier one by
+    # more than 5 % (the paper's own D 20 decayed from its overshoot into a limit cycle)
+    assert r.growth <= 1.0 + GROWTH_TOLERANCE, r.growth
 
 
 # ----------------------------------------------------------------------------- paper + damping

@@ -128,7 +128,10 @@ def _local(workdir: str, app: Path, make: bool = True) -> Path:
     return local
 
 
-def test_install_steps_in_a_clean_venv(tmp_path):
+def test_install_steps_in_a_clean_venv(tmp_path, monkeypatch):
+    # pip byte-compiles every installed module by default: ~40 % of the steps' CPU time here,
+    # and irrelevant to whether they work (pip ignores compile failures), so not done here
+    monkeypatch.setenv("PIP_NO_COMPILE", "1")  # also for the venv's own pip (ensurepip)
     web_stage, final = _stages()[0], _stages()[-1]
     app = tmp_path / "app"
     app.mkdir()

@@ -24,8 +24,10 @@ CLAMPED3 = modal_basis(RIG, "clamped", 3)
 
 
 @pytest.fixture(scope="module")
-def nominal_runs():
-    return [simulate_open_loop(default_line(), EmulatorConfig(), np.random.default_rng(s))
+def nominal_runs(default_line_open_loop):
+    # seed 0 is the shared run of conftest.py (the same computation)
+    return [default_line_open_loop if s == 0 else
+            simulate_open_loop(default_line(), EmulatorConfig(), np.random.default_rng(s))
             for s in SEEDS]
 
 

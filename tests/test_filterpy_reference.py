@@ -1,4 +1,7 @@
-"""The filterpy build of the estimator gives the compiled estimator's end-effector estimate."""
+"""The filterpy build of the estimator gives the compiled estimator's end-effector estimate:
+`pinned` modes (n_e = 1, 2) and `clamped` modes (n_e = 1, 3: constraints that depend on q_e, a
+tangent basis that turns, covariance transport that is not the identity), at rest and through
+the motion. ``flexrig figures --only filterpy`` runs all four over the whole line."""
 
 from __future__ import annotations
 
@@ -8,9 +11,6 @@ import pytest
 from estimator_core.dae_ukf import DaeUkfParameters
 from estimator_core.estimator import Estimator, EstimatorParameters
 from estimator_core.filterpy_reference import FilterpyEstimator
-from estimator_core.trajectories import default_line
-from rig_emulator.emulator import EmulatorConfig
-from rig_emulator.openloop import simulate_open_loop
 
 SAMPLES = 2000  # of the default line's 10000 (the bench runs the whole line)
 TOL_M = 1e-6
@@ -19,11 +19,23 @@ PARAMS = {
     "n_e=1": EstimatorParameters(),
     "n_e=2": EstimatorParameters(dae=DaeUkfParameters(n_modes=2)),
 }
+CLAMPED = {
+    "clamped n_e=1": EstimatorParameters(dae=DaeUkfParameters(n_modes=1, family="clamped")),
+    "clamped n_e=3": EstimatorParameters(dae=DaeUkfParameters(n_modes=3, family="clamped")),
+}
+# (reset sample, samples) for the clamped builds: the first 400 samples at rest, and through
+# the motion -- n_e = 1 restarted at rest just before it (the whole line), n_e = 3 (filterpy
+# takes ~15 ms a step there) restarted at the measured drive positions in the middle of it,
+# t = 1.1 ... 1.25 s, where the sleds move fastest and the estimate starts out of step
+CLAMPED_WINDOWS = {
+    "clamped n_e=1": {"start": (0, 400), "motion": (3999, 2000)},
+    "clamped n_e=3": {"start": (0, 400), "motion": (4400, 600)},
+}
 
 
 @pytest.fixture(scope="module")
-def line_run():
-    return simulate_open_loop(default_line(), EmulatorConfig(), np.random.default_rng(0))
+def line_run(default_line_open_loop):
+    return default_line_open_loop  # the open-loop default line, seed 0 (conftest.py)
 
 
 # (reset sample, samples): the first 2000 samples (rest, then the estimator settles) and a
@@ -45,11 +57,16 @@ def test_parameter_sets_are_the_ones_meant():
     p1, p2 = PARAMS["n_e=1"].dae, PARAMS["n_e=2"].dae
     assert (p1.n_modes, p1.used_integrator, p1.used_gauges) == (1, "euler", (1,))
     assert (p2.n_modes, p2.used_integrator, p2.used_gauges) == (2, "rk4", (0, 1, 2))
+    c1, c3 = CLAMPED["clamped n_e=1"].dae, CLAMPED["clamped n_e=3"].dae
+    assert (c1.family, c1.n_modes, c1.used_integrator, c1.used_gauges) == ("clamped", 1,
+                                                                          "euler", (1,))
+    assert (c3.family, c3.n_modes, c3.used_integrator, c3.used_gauges) == ("clamped", 3, "rk4",
+                                                                          (0, 1, 2))
 
 
-@pytest.mark.parametrize("name", list(PARAMS))
+@pytest.mark.parametrize("name", list(PARAMS) + list(CLAMPED))
 def test_reset_is_the_estimators(line_run, name):
-    params = PARAMS[name]
+    params = {**PARAMS, **CLAMPED}[name]
     est = Estimator(line_run.config.rig, params)
     est.reset(line_run.s_meas[0])
     ref = FilterpyEstimator(line_run.config.rig, params, basis=est.basis)
@@ -77,6 +94,25 @@ def test_same_end_effector_estimate_on_the_default_line(line_run, name, window):
     assert est.counters.newton_nonconverged == 0
     if window == "motion":  # the whole 0.18 m line, not a comparison at rest
         assert np.ptp(batch.ee[:, 0]) > 0.14
+
+
+@pytest.mark.parametrize("window", ["start", "motion"])
+@pytest.mark.parametrize("name", list(CLAMPED))
+def test_same_end_effector_estimate_with_clamped_modes(line_run, name, window):
+    k0, n = CLAMPED_WINDOWS[name][window]
+    S = line_run.s_meas[k0 + 1:k0 + n + 1]
+    K = line_run.kappa_meas[k0 + 1:k0 + n + 1]
+    est, batch, ee_ref = _both(line_run, CLAMPED[name], k0, S, K)
+    assert np.max(np.abs(est.c.phi_J)) > 0.1  # the constraints depend on q_e
+    diff = np.linalg.norm(ee_ref - batch.ee, axis=1)
+    assert np.all(np.isfinite(ee_ref))
+    assert np.max(diff) <= TOL_M, (int(np.argmax(diff)), float(np.max(diff)))
+    assert est.counters.newton_nonconverged == 0
+    if window == "motion":
+        assert np.ptp(batch.ee[:, 0]) > (0.14 if n >= 2000 else 0.04)  # of the 0.15 m in x
+        # the tangent basis turned with the frame: the transport was not the identity
+        J0 = _both(line_run, CLAMPED[name], k0, S[:1], K[:1])[0].J
+        assert np.max(np.abs(est.J - J0)) > 1e-4
 
 
 def test_same_estimate_with_missing_readings_and_outliers(line_run):
