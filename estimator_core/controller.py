@@ -52,7 +52,7 @@ FEEDTHROUGH_SOURCES = ("exact", "table")
 P_BOUNDS = (5.0, 20.0)  # s^-2
 D_BOUNDS = (5.0, 12.5)  # s^-1
 EXPLORE_BOUNDS = (0.0, 200.0)  # P and D of the stability map (explore=True), exclusive of 0
-K_BOUNDS = (0.0, 20.0)  # s^-1, added 2 zeta_1 omega_1 of the first mode
+K_BOUNDS = (0.0, 10.0)  # s^-1, added 2 zeta_1 omega_1; 20 left 0.65 mm at rest in `damping`
 RETURN_BOUNDS_HZ = (0.05, 5.0)
 PAPER_GAINS = (5.0, 20.0)  # P s^-2, D s^-1 of the paper's experiment (outside the box here)
 

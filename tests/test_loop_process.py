@@ -20,7 +20,7 @@ import pytest
 from _support import wait_for as _wait_for
 
 from estimator_core.params import HOME_POSE
-from server.loop_process import LoopCore, LoopProcess
+from server.loop_process import GAIN_NAMES, LoopCore, LoopProcess
 from server.planning import TrajectoryPlanner
 from server.telemetry import (
     CHANNEL_INDEX,
@@ -328,7 +328,8 @@ def test_invalid_commands_return_errors_and_change_nothing(loop, planner):
     assert good["ok"] and good["result"] == {**before["gains"], "P": 10.0,
                                              "velocity_error_hz": 0.1}
     assert client.command("get_gains")["result"]["P"] == 10.0
-    assert client.command("set_gains", **before["gains"])["result"] == before["gains"]
+    gains = {k: v for k, v in before["gains"].items() if k in GAIN_NAMES}  # not the warning
+    assert client.command("set_gains", **gains)["result"] == before["gains"]
     tuned = client.command("set_estimator", sigma_kappa=2e-3)
     assert tuned["ok"] and tuned["result"]["sigma_kappa"] == 2e-3
     assert client.command("set_estimator", **before["estimator"]["tuning"])["ok"]

@@ -14,7 +14,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from estimator_core.controller import D_BOUNDS, P_BOUNDS, ControllerParameters
+from estimator_core.controller import D_BOUNDS, K_BOUNDS, P_BOUNDS, ControllerParameters
 from estimator_core.params import ParameterError
 from estimator_core.trajectories import default_line
 from rig_emulator.closedloop import (
@@ -97,7 +97,8 @@ def test_box_points_are_corners_edge_midpoints_and_centre():
     ds = (D_BOUNDS[0], 0.5 * sum(D_BOUNDS), D_BOUNDS[1])
     assert pts == {(a, b) for a in ps for b in ds}
     assert len(gain_box_points("paper+damping")) == 11
-    assert [p.K for p in gain_box_points("damping")] == [0.0, 10.0, 20.0]
+    assert [p.K for p in gain_box_points("damping")] == [K_BOUNDS[0], 0.5 * sum(K_BOUNDS),
+                                                         K_BOUNDS[1]]
     with pytest.raises(ValueError, match="mode must be"):
         gain_box_points("off")
 
@@ -137,8 +138,9 @@ REST_POINTS = [("paper", {"P": _P_LO, "D": _D_HI}), ("paper", {"P": _P_HI, "D": 
                ("paper", {"P": _P_HI, "D": _D_LO}),
                ("paper+damping", {"P": _P_LO, "D": _D_HI}),
                ("paper+damping", {"P": _P_HI, "D": _D_HI}),
-               ("paper+damping", {"K": 20.0}),
-               ("damping", {"K": 0.0}), ("damping", {"K": 10.0}), ("damping", {"K": 20.0})]
+               ("paper+damping", {"K": K_BOUNDS[1]}),
+               ("damping", {"K": K_BOUNDS[0]}), ("damping", {"K": 0.5 * sum(K_BOUNDS)}),
+               ("damping", {"K": K_BOUNDS[1]})]
 
 
 @pytest.mark.parametrize(("mode", "gains"), REST_POINTS,
