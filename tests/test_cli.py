@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from estimator_core.controller import D_BOUNDS
+from estimator_core.controller import D_BOUNDS, K_BOUNDS
 from server.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
@@ -182,7 +182,8 @@ def test_simulate_text_output(capsys):
     (["simulate", "--controller", "paper", "--gains", "5,20"], ["D", "allow-unstable-gains"]),
     (["simulate", "--controller", "paper", "--gains", "5,500", "--allow-unstable-gains"],
      ["D", "[0, 200]"]),
-    (["simulate", "--controller", "damping", "--damping-gain", "-1"], ["K", "[0, 20]"]),
+    (["simulate", "--controller", "damping", "--damping-gain", "-1"],
+     ["K", f"[{K_BOUNDS[0]:g}, {K_BOUNDS[1]:g}]"]),
     (["simulate", "--controller", "damping", "--damping-gain", "nan"], ["--damping-gain",
                                                                         "finite"]),
     (["simulate", "--shaper", "zvdd"], ["--shaper", "zv", "zvd"]),
