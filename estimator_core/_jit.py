@@ -8,6 +8,7 @@ function as ``.py_func``, which the tests use to check compiled against uncompil
 import hashlib
 import os
 import shutil
+import time
 from pathlib import Path
 
 import numba
@@ -37,9 +38,23 @@ def _kernel_source_hash() -> str:
     return source_hash()
 
 
+_STALE_CACHE_S = 86400.0
+
+
+def _unused_for(directory: Path) -> float:
+    """Seconds since anything in ``directory`` (one level deep) was last written."""
+    try:
+        stamps = [directory.stat().st_mtime] + [p.stat().st_mtime for p in directory.iterdir()]
+    except OSError:
+        return 0.0
+    return time.time() - max(stamps)
+
+
 def _configure_cache() -> None:
     """Cache under $NUMBA_CACHE_DIR (or .numba_cache/ beside the packages)/<source hash>;
-    sibling directories of older sources are removed."""
+    sibling directories of other sources are removed once unused for a day (a process still
+    running an older source -- a long figures run beside an edit -- keeps writing to its own
+    directory; removing it at once made numba fail in that process)."""
     root = Path(__file__).resolve().parents[1]
     base = Path(os.environ.get("NUMBA_CACHE_DIR") or root / ".numba_cache")
     target = base / _kernel_source_hash()
@@ -47,7 +62,7 @@ def _configure_cache() -> None:
         target.mkdir(parents=True, exist_ok=True)
         if base == root / ".numba_cache":
             for old in base.iterdir():
-                if old.is_dir() and old != target:
+                if old.is_dir() and old != target and _unused_for(old) > _STALE_CACHE_S:
                     shutil.rmtree(old, ignore_errors=True)
     except OSError:
         return  # read-only tree: numba falls back to its own locations

@@ -696,25 +696,6 @@ AT_REST_SEEDS = (0, 1, 2, 3, 4)
 AT_REST_S = 60.0
 
 
-def box_points() -> list[tuple[str, float, float]]:
-    """Corners, edge midpoints and centre of the validated gain box (name, P, D)."""
-    from estimator_core.controller import D_BOUNDS, P_BOUNDS
-
-    (p0, p1), (d0, d1) = P_BOUNDS, D_BOUNDS
-    pm, dm = 0.5 * (p0 + p1), 0.5 * (d0 + d1)
-    return [("corner", p0, d0), ("corner", p0, d1), ("corner", p1, d0), ("corner", p1, d1),
-            ("edge", pm, d0), ("edge", pm, d1), ("edge", p0, dm), ("edge", p1, dm),
-            ("centre", pm, dm)]
-
-
-def record_rest_row(out: Recorder, mode: str, P: float, D: float, seed: int,
-                    max_error_mm: float, stable: bool, command: str) -> None:
-    """The figures of one at-rest run (for the hook below and its one-seed test)."""
-    pre = f"{mode}.{gain_key(P, D)}.seed{seed}"
-    out.add(f"{pre}.max_error_mm", max_error_mm, "mm", rel(0.15, 0.02), command, seed)
-    out.add(f"{pre}.stable", bool(stable), "", EXACT, command, seed)
-
-
 AT_REST_MODES = ("paper", "damping", "paper+damping")
 
 
