@@ -128,35 +128,49 @@ def _local(workdir: str, app: Path, make: bool = True) -> Path:
     return local
 
 
-def test_install_steps_in_a_clean_venv(tmp_path, monkeypatch):
-    # pip byte-compiles every installed module by default: ~40 % of the steps' CPU time here,
-    # and irrelevant to whether they work (pip ignores compile failures), so not done here
-    monkeypatch.setenv("PIP_NO_COMPILE", "1")  # also for the venv's own pip (ensurepip)
-    web_stage, final = _stages()[0], _stages()[-1]
+def _clean_env() -> dict:
+    return {k: v for k, v in os.environ.items() if not k.startswith(("PYTHON", "VIRTUAL_ENV"))}
+
+
+def test_web_install_steps(tmp_path):
+    # the front-end stage on its own: the service stage copies only its result
+    web_stage = _stages()[0]
     app = tmp_path / "app"
     app.mkdir()
     _copy_context(web_stage, app)
-    _copy_context(final, app)
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("PYTHON", "VIRTUAL_ENV"))}
     for workdir, cmd in _install_steps(web_stage, "web"):
-        _run(cmd, _local(workdir, app), env)
+        _run(cmd, _local(workdir, app), _clean_env())
     assert (app / "web" / "node_modules" / "uplot" / "dist").is_dir()
+
+
+def test_python_install_steps_in_a_clean_venv(tmp_path, monkeypatch):
+    # pip byte-compiles every installed module by default: ~40 % of the steps' CPU time here,
+    # and irrelevant to whether they work (pip ignores compile failures), so not done here
+    monkeypatch.setenv("PIP_NO_COMPILE", "1")  # also for the venv's own pip (ensurepip)
+    final = _stages()[-1]
+    app = tmp_path / "app"
+    app.mkdir()
+    _copy_context(final, app)
     env_dir = tmp_path / "venv"
     venv.EnvBuilder(with_pip=True, clear=True).create(env_dir)
     bin_dir = env_dir / "bin"
+    env = _clean_env()
     env = dict(env, PATH=f"{bin_dir}{os.pathsep}{env['PATH']}", VIRTUAL_ENV=str(env_dir),
                NUMBA_CACHE_DIR=str(tmp_path / "numba_cache"))
     for workdir, cmd in _install_steps(final, "python"):
         _run(cmd, _local(workdir, app), env)
     py = bin_dir / "python"
     assert py.exists() and Path(sys.executable) != py
-    check = subprocess.run(
+    # the two start-up checks are independent: run them side by side
+    check = subprocess.Popen(
         [str(bin_dir / "flexrig"), "serve", "--help"], cwd=tmp_path, env=env,
-        capture_output=True, text=True, timeout=120)
-    assert check.returncode == 0 and "--viser-port" in check.stdout, check.stderr
-    imports = subprocess.run(
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    imports = subprocess.Popen(
         [str(py), "-c", "import server.app, server.ws, server.viser_view, viser, fastapi, "
          "uvicorn, numba, filterpy; import server.app as a; print(a.__file__)"],
-        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
-    assert imports.returncode == 0, imports.stderr
-    assert str(app) in imports.stdout  # the venv runs the copied tree, not this checkout
+        cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    check_out, check_err = check.communicate(timeout=120)
+    imports_out, imports_err = imports.communicate(timeout=300)
+    assert check.returncode == 0 and "--viser-port" in check_out, check_err
+    assert imports.returncode == 0, imports_err
+    assert str(app) in imports_out  # the venv runs the copied tree, not this checkout
