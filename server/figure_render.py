@@ -321,6 +321,95 @@ def render_controller_table(f: dict) -> str:
     return "\n".join(rows)
 
 
+def _ctrl(f: dict, case: str, key: str, seed: int = 0) -> Any:
+    return _v(f, f"controller.{case}.seed{seed}.{key}")
+
+
+def _ctrl_gains(f: dict, case: str) -> str:
+    return f"{_v(f, f'controller.{case}.P'):g}, {_v(f, f'controller.{case}.D'):g}"
+
+
+def _feedthrough_text(f: dict) -> str:
+    pairs = [(_ctrl(f, m, "tracking_rms_mm"), _ctrl(f, f"{m}.table", "tracking_rms_mm"))
+             for m in ("paper", "paper+damping")]
+    within = max(abs(a - b) / a for a, b in pairs)
+    (pe, pt), (de, dt) = pairs
+    return (f"equal within {max(1, math.ceil(100 * within)):.0f} % (tracking rms `paper` "
+            f"{sig(pe)} vs {sig(pt)} mm, `paper+damping` {sig(de)} vs {sig(dt)} mm, seed 0)")
+
+
+def _highpass_text(f: dict) -> str:
+    def case(c):
+        return (f"{sig(_ctrl(f, c, 'tracking_rms_mm'))} mm rms, residual "
+                f"{sig(_ctrl(f, c, 'residual_mm'))} mm, settling "
+                f"{sig(_ctrl(f, c, 'settling_time_s'))} s")
+    return (f"`paper+damping` with both at 0.5 Hz: {case('paper+damping.highpass0.5')}; at "
+            f"2 Hz: {case('paper+damping.highpass2')}; bypassed: "
+            f"{case('paper+damping.highpass0')}; the defaults: {case('paper+damping')}")
+
+
+def _d20_text(f: dict) -> str:
+    return (f"D = 20 passes the estimator's velocity noise as "
+            f"{sig(_ctrl(f, 'paper+damping.D20', 'correction_acceleration_max'), 2)} m/s² of "
+            f"acceleration corrections and costs the estimate "
+            f"{sig(_ctrl(f, 'paper+damping.D20', 'ee_est_error_rms_mm'), 2)} mm rms; D = 10 keeps "
+            f"it at {sig(_ctrl(f, 'paper+damping', 'ee_est_error_rms_mm'), 2)} mm")
+
+
+def _without_gc_text(f: dict) -> str:
+    parts = []
+    for mode in ("paper", "paper+damping"):
+        pre = f"stability.{mode}.without_compensation."
+        gains = f"({_v(f, pre + 'P'):g}, {_v(f, pre + 'D'):g})"
+        if _v(f, pre + "saturated"):
+            what = (f"saturates the drives ({sig(_v(f, pre + 'tracking_rms_mm'))} mm rms, decay "
+                    f"ratio {sig(_v(f, pre + 'decay_ratio'))})")
+        else:
+            what = ("is " + ("stable" if _v(f, pre + "stable") else "unstable")
+                    + f" ({sig(_v(f, pre + 'tracking_rms_mm'))} mm rms)")
+        parts.append(f"`{mode}` at {gains} {what}")
+    return "; ".join(parts)
+
+
+def _overshoot_text(f: dict) -> str:
+    return (f"{sig(_ctrl(f, 'paper', 'residual_mm'))} vs {sig(_ctrl(f, 'off', 'residual_mm'))} "
+            f"mm open loop, `paper` at ({_ctrl_gains(f, 'paper')})")
+
+
+def _slow_motions_text(f: dict) -> str:
+    def more(case):
+        a = _ctrl(f, f"{case}.off", "tracking_rms_mm")
+        b = _ctrl(f, f"{case}.paper+damping", "tracking_rms_mm")
+        return f"{100 * (b / a - 1):+.0f} %"
+    ts_off = _ctrl(f, "circle.off", "settling_time_s")
+    ts_pd = _ctrl(f, "circle.paper+damping", "settling_time_s")
+    return (f"tracking rms {more('circle')}, {more('p2p')}) while it still settles the circle "
+            f"{ts_off / ts_pd:.0f}× faster")
+
+
+def _at_rest_text(f: dict) -> str:
+    parts = []
+    for mode in ("paper", "damping", "paper+damping"):
+        pre = f"at-rest.{mode}."
+        n = len({k[len(pre):].split(".seed")[0] for k in f
+                 if k.startswith(pre) and ".seed" in k})
+        parts.append(f"`{mode}` {sig(_v(f, pre + 'worst_max_error_mm'), 2)} mm ({n} points)")
+    seeds = sorted({int(k.rsplit(".seed", 1)[1].split(".")[0]) for k in f
+                    if k.startswith("at-rest.") and ".seed" in k})
+    return ("largest tip error at rest over the box's corners, edge midpoints and centre, 60 s, "
+            f"seeds {seeds[0]}–{seeds[-1]}: " + ", ".join(parts))
+
+
+# the controller section's sentences, inline
+CONTROLLER_TEXT: dict[str, Callable[[dict], str]] = {
+    "feedthrough-table": _feedthrough_text,
+    "highpass-corners": _highpass_text,
+    "damping-d20": _d20_text,
+    "slow-motions": _slow_motions_text,
+    "paper-overshoot": _overshoot_text,
+}
+
+
 @dataclass(frozen=True)
 class Renderer:
     render: Callable[[dict], str]
@@ -338,6 +427,9 @@ RENDERERS: dict[str, Renderer] = {
     "speed-text": Renderer(render_speed_text, ("bench",)),
     "stability-table": Renderer(render_stability_table, ("stability",)),
     "controller-table": Renderer(render_controller_table, ("controller",)),
+    **{name: Renderer(fn, ("controller",)) for name, fn in CONTROLLER_TEXT.items()},
+    "without-gc": Renderer(_without_gc_text, ("stability",)),
+    "at-rest-worst": Renderer(_at_rest_text, ("at-rest",)),
 }
 MARKER = re.compile(r"(<!-- figures:([a-z0-9-]+) -->)(.*?)(<!-- /figures -->)", re.DOTALL)
 
