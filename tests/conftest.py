@@ -18,6 +18,19 @@ left with a long group at the end. The order only balances the workers; no test 
 
 Runs that several modules compute identically are session fixtures here (one per worker).
 
+Priorities: with two or more workers, a worker lowers its own CPU priority (``nice`` +10,
+inherited by the processes it starts) before its first test outside the paced group, whose
+service and loops keep real time and whose install test (below) would otherwise be slowed past
+a minute. The CPU-bound tests only care about throughput: they take whatever CPU the paced
+group leaves, so the total is unchanged while the paced tests run as on an idle core. A process
+cannot raise its priority again, so a worker that has yielded stays so (the paced group starts
+first, see ``FIRST``).
+
+The Dockerfile test (``PACED_FIRST``) opens the paced group: its clean-venv install (~42 s
+alone, most of it pip resolving against the index and unpacking 600 MB) took 58-67 s beside
+the paced service and a CPU-bound worker. First in the group it runs while the other workers
+compile (cold cache) or at full priority over them (warm), and the paced tests after it.
+
 On a fresh numba cache every worker (and every loop process it starts) would compile the same
 kernels at the same time -- two minutes of both cores for one result. With two or more workers,
 each worker first takes what is left of three compile parts (estimator, emulator, closed loop)
@@ -25,7 +38,7 @@ under a file lock in the numba cache directory, skipping a part another worker i
 then waits for the others' parts: each part is compiled once, the parts in parallel, and
 everything after (tests, loop processes, services) loads them. A part's marker file makes this
 a no-op on a warm cache. The modules in ``NUMBA_FREE`` need no kernels: they run before it (the
-Dockerfile test is second in ``FIRST``, so that one worker installs while the other compiles).
+Dockerfile test opens the paced group, so that one worker installs while the others compile).
 """
 
 from __future__ import annotations
@@ -39,15 +52,19 @@ import pytest
 
 PACED = ("test_api", "test_ws", "test_loop_process", "test_e2e_browser", "test_viser_view")
 SPREAD = ("test_filterpy_reference", "test_stability", "test_figures")
-FIRST = ("paced", "test_dockerfile", "test_closed_loop", "test_borrowing", "test_cli",
+FIRST = ("paced", "test_closed_loop", "test_borrowing", "test_cli",
          "test_stability", "test_figures", "test_estimator", "test_filterpy_reference",
          "test_controller")
 NUMBA_FREE = ("test_dockerfile", "test_setup_commands", "test_web_unit")
 
 
+PACED_FIRST = ("test_dockerfile",)
+YIELDING_NICE = 10
+
+
 def _group(item: pytest.Item) -> str | None:
     module = item.module.__name__.rpartition(".")[2]
-    if module in PACED:
+    if module in PACED or module in PACED_FIRST:
         return "paced"
     return None if module in SPREAD else module
 
@@ -69,8 +86,22 @@ def pytest_collection_modifyitems(config, items):
         if group is not None:
             item.add_marker(pytest.mark.xdist_group(group))
     # longest groups first; a stable sort keeps the file order within and between the rest
-    items.sort(key=lambda item: rank.get(_group(item) or item.module.__name__.rpartition(".")[2],
-                                         len(FIRST)))
+    def module(item):
+        return item.module.__name__.rpartition(".")[2]
+
+    items.sort(key=lambda item: (rank.get(_group(item) or module(item), len(FIRST)),
+                                 module(item) not in PACED_FIRST))
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item):
+    """Yield the CPU to the paced and install tests (module docstring, "Priorities")."""
+    if int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")) < 2:
+        return  # one process runs everything, the paced tests included
+    if _group(item) == "paced":
+        return
+    if os.getpriority(os.PRIO_PROCESS, 0) < YIELDING_NICE:
+        os.setpriority(os.PRIO_PROCESS, 0, YIELDING_NICE)
 
 
 @pytest.fixture(scope="session")
