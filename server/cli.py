@@ -152,13 +152,6 @@ def _gains(text: str) -> tuple[float, float]:
     return (P, D)
 
 
-def _non_negative(text: str) -> float:
-    value = _finite(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
-    return value
-
-
 def _waypoints(text: str) -> tuple[tuple[float, float], ...]:
     items = [p for p in text.split(";") if p.strip()]
     if len(items) < 2:
@@ -706,6 +699,17 @@ def _reduction(off: float | None, on: float | None) -> float | None:
     return 1.0 - on / off
 
 
+def record_columns(estimated, run) -> dict[str, np.ndarray]:
+    """The ``--record`` CSV's columns, in order: those of the estimated run
+    (``server.evaluation.EstimatedRun``), then the controller's drive corrections of the
+    closed-loop run (``rig_emulator.closedloop.ClosedLoopRun``)."""
+    cols = estimated.record_columns()
+    n = len(cols["t"])
+    cols["s1_corr"] = run.corr[:n, 0, 0]
+    cols["s2_corr"] = run.corr[:n, 0, 1]
+    return cols
+
+
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from rig_emulator.openloop import write_csv
 
@@ -747,11 +751,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
                       "settling_speedup": (s_off / s_on if s_off is not None and s_on
                                            else None)}
         if record is not None:
-            cols = estimated.record_columns()
-            n = len(cols["t"])
-            cols["s1_corr"] = run.corr[:n, 0, 0]
-            cols["s2_corr"] = run.corr[:n, 0, 1]
-            write_csv(record, cols)
+            write_csv(record, record_columns(estimated, run))
         if plot is not None:
             if compare:
                 from server.plots import plot_controller_comparison

@@ -98,6 +98,16 @@ def _controller_modes() -> list[str]:
     return list(CONTROLLER_MODES)
 
 
+def hello_message(facts: dict[str, Any], *, client_id: int, fps: int, ack: bool,
+                  subscribed: list[str], fields: list[str],
+                  recent_events: list[dict]) -> dict[str, Any]:
+    """The first message to a client (``docs/telemetry.md``): its connection, the hub's
+    static ``facts`` (:meth:`TelemetryHub.describe`) and the newest events."""
+    return {"type": "hello", "client_id": client_id, "fps": fps, "ack": ack,
+            "subscribed": subscribed, "fields": fields, **facts,
+            "recent_events": recent_events}
+
+
 # ----------------------------------------------------------------------------- parameters
 
 
@@ -737,10 +747,10 @@ class TelemetryHub:
         tasks: list[asyncio.Task] = []
         try:
             self._join(c, fps, channels)
-            hello = {"type": "hello", "client_id": c.id, "fps": fps, "ack": ack,
-                     "subscribed": ordered_channels(channels),
-                     "fields": ["t", *c.group.encoder.fields], **self.describe(),
-                     "recent_events": [ev for _, ev in list(self._events)[-100:]]}
+            hello = hello_message(self.describe(), client_id=c.id, fps=fps, ack=ack,
+                                  subscribed=ordered_channels(channels),
+                                  fields=["t", *c.group.encoder.fields],
+                                  recent_events=[ev for _, ev in list(self._events)[-100:]])
             c.control.append(_dumps(hello))
             assert self._stopping is not None
             tasks = [asyncio.create_task(self._sender(c), name=f"ws-send-{c.id}"),

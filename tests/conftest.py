@@ -55,7 +55,7 @@ SPREAD = ("test_filterpy_reference", "test_stability", "test_figures")
 FIRST = ("paced", "test_closed_loop", "test_borrowing", "test_cli",
          "test_stability", "test_figures", "test_estimator", "test_filterpy_reference",
          "test_controller")
-NUMBA_FREE = ("test_dockerfile", "test_setup_commands", "test_web_unit")
+NUMBA_FREE = ("test_dockerfile", "test_setup_commands", "test_web_unit", "test_contract")
 
 
 PACED_FIRST = ("test_dockerfile",)
@@ -114,6 +114,18 @@ def default_line_open_loop():
     from rig_emulator.bench import default_line_run
 
     return default_line_run()
+
+
+@pytest.fixture
+def ring():
+    """A fresh shared-memory telemetry ring of 20000 rows (5 s at 4 kHz), unlinked after the
+    test (``tests/test_loop_process.py``, ``tests/test_viser_view.py``)."""
+    from server.telemetry import TelemetryRing
+
+    r = TelemetryRing.create(capacity=20000)
+    yield r
+    r.close()
+    r.unlink()
 
 
 # ----------------------------------------------------------------------------- compile once
