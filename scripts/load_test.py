@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import base64
 import json
 import math
 import os
@@ -260,68 +259,10 @@ async def run_client(url: str, stats: ClientStats, seconds: float, t0: float,
         stats.error = f"{type(err).__name__}: {err}"
 
 
-class RawClient:
-    """A plain-socket WebSocket client with a tiny receive buffer (a client that stops
-    reading fills the server's buffers quickly)."""
-
-    def __init__(self, url: str, rcvbuf: int = 4096):
-        u = urlsplit(url)
-        self.sock = socket.socket()
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
-        self.sock.settimeout(30.0)
-        self.sock.connect((u.hostname, u.port or 80))
-        path = u.path + (f"?{u.query}" if u.query else "")
-        key = base64.b64encode(os.urandom(16)).decode()
-        self.sock.sendall((f"GET {path} HTTP/1.1\r\nHost: {u.netloc}\r\nUpgrade: websocket\r\n"
-                           f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
-                           f"Sec-WebSocket-Version: 13\r\n\r\n").encode())
-        self.buf = b""
-        while b"\r\n\r\n" not in self.buf:
-            self._fill()
-        head, self.buf = self.buf.split(b"\r\n\r\n", 1)
-        if not head.startswith(b"HTTP/1.1 101"):
-            raise ConnectionError(head.decode(errors="replace"))
-
-    def _fill(self) -> None:
-        chunk = self.sock.recv(65536)
-        if not chunk:
-            raise ConnectionError("closed by the server")
-        self.buf += chunk
-
-    def _take(self, n: int) -> bytes:
-        while len(self.buf) < n:
-            self._fill()
-        out, self.buf = self.buf[:n], self.buf[n:]
-        return out
-
-    def _pong(self, payload: bytes) -> None:
-        mask = os.urandom(4)
-        body = bytes(b ^ mask[i % 4] for i, b in enumerate(payload))
-        self.sock.sendall(bytes([0x8A, 0x80 | len(payload)]) + mask + body)
-
-    def recv_text(self) -> bytes:
-        while True:
-            b0, b1 = self._take(2)
-            n = b1 & 0x7F
-            if n == 126:
-                n = struct.unpack("!H", self._take(2))[0]
-            elif n == 127:
-                n = struct.unpack("!Q", self._take(8))[0]
-            payload = self._take(n)
-            op = b0 & 0x0F
-            if op == 0x1:
-                return payload
-            if op == 0x8:
-                raise ConnectionError(f"closed by the server: {payload[2:]!r}")
-            if op == 0x9:
-                self._pong(payload)
-
-    def close(self) -> None:
-        self.sock.close()
-
-
 def run_staller(url: str, stats: ClientStats, seconds: float, t0: float, stall_start: float,
                 stall_seconds: float) -> None:
+    from server.ws_client import RawClient
+
     try:
         raw = RawClient(url)
     except Exception as err:

@@ -212,7 +212,6 @@ def create_app(settings: Settings, *, loop=None, web_dir: Path | None = None,
                               "\"kind\", \"message\"}}.",
                   responses={422: {"model": ErrorReply}, 503: {"model": ErrorReply}})
     app.state.runtime = runtime
-    app.state.settings = settings
     _add_error_handlers(app)
     authorized = _token_dependency(settings)
     _add_api_routes(app, runtime, authorized)
@@ -438,16 +437,13 @@ def _keep_dashboard_last(app: FastAPI) -> None:
         routes.append(r)
 
 
-# ----------------------------------------------------------------------------- hooks
+# ----------------------------------------------------------------------------- telemetry, 3D view
 
 
 async def _start_telemetry(app: FastAPI, runtime: Runtime) -> None:
-    """HOOK (server/ws.py, another helper): the telemetry WebSocket at /ws/telemetry."""
-    try:
-        from server import ws
-    except ImportError:
-        log.warning("server/ws.py is missing: no telemetry WebSocket")
-        return
+    """The telemetry WebSocket at /ws/telemetry (:mod:`server.ws`)."""
+    from server import ws
+
     runtime.hub = ws.TelemetryHub(runtime.client)
     await runtime.hub.start()
     if not getattr(app.state, "telemetry_route_added", False):
@@ -464,7 +460,7 @@ async def _stop_telemetry(runtime: Runtime) -> None:
 
 
 def _start_viser(runtime: Runtime) -> None:
-    """HOOK (server/viser_view.py): the 3D view on ``settings.viser_port`` (0: disabled)."""
+    """The 3D view (:mod:`server.viser_view`) on ``settings.viser_port`` (0: disabled)."""
     settings = runtime.settings
     if not settings.viser_enabled:
         return

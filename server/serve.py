@@ -1,13 +1,13 @@
 """``flexrig serve``: check the ports, then run uvicorn on the app of :mod:`server.app`.
 
 The HTTP socket is bound here before anything starts (and handed to uvicorn, so nobody can
-take the port in between); the 3D view's port is checked the same way and released for viser.
+take the port in between); the 3D view's port is checked the same way and released for viser
+(both by :mod:`server.ports`).
 A bad setting or a busy port is one message and exit code 2, before the loop process starts.
 """
 
 from __future__ import annotations
 
-import errno
 import os
 import signal
 import socket
@@ -15,44 +15,10 @@ import sys
 from collections.abc import Callable, Mapping
 from typing import Any, NoReturn, TextIO
 
+from server.ports import PortUnavailableError, bind_socket, check_port_free
 from server.settings import Settings, SettingsError
 
 PROG = "flexrig"
-
-
-class PortUnavailable(SettingsError):
-    """A port that is in use, or a host that cannot be bound."""
-
-
-def bind_socket(host: str, port: int, option: str) -> socket.socket:
-    """A TCP socket bound to (host, port), not listening yet; PortUnavailable otherwise."""
-    try:
-        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM,
-                                   flags=socket.AI_PASSIVE)
-    except socket.gaierror as err:
-        raise PortUnavailable(f"--host {host!r}: cannot resolve it ({err.strerror}); give an "
-                              f"IP address such as 127.0.0.1 or 0.0.0.0") from None
-    family, kind, proto, _, address = infos[0]
-    sock = socket.socket(family, kind, proto)
-    try:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn does
-        if family == socket.AF_INET6:
-            sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 1)
-        sock.bind(address)
-    except OSError as err:
-        sock.close()
-        if err.errno == errno.EADDRINUSE:
-            raise PortUnavailable(f"{option} {port}: port {port} on {host} is already in use "
-                                  f"(another flexrig serve?); choose a free port with "
-                                  f"{option}") from None
-        if err.errno in (errno.EACCES, errno.EPERM):
-            raise PortUnavailable(f"{option} {port}: no permission to bind port {port} "
-                                  f"(ports below 1024 need privileges); use a port >= 1024"
-                                  ) from None
-        raise PortUnavailable(f"--host {host!r}: cannot bind {host}:{port} ({err.strerror}); "
-                              f"give an address of this machine, e.g. 127.0.0.1 or 0.0.0.0"
-                              ) from None
-    return sock
 
 
 def serve(flags: Mapping[str, Any], *, fail: Callable[[str], NoReturn],
@@ -66,8 +32,6 @@ def serve(flags: Mapping[str, Any], *, fail: Callable[[str], NoReturn],
     except SettingsError as err:
         fail(str(err))
     if settings.viser_enabled:
-        from server.viser_view import PortUnavailableError, check_port_free
-
         try:
             check_port_free(settings.host, settings.viser_port)
         except PortUnavailableError as err:
@@ -123,8 +87,6 @@ def run(settings: Settings, http_socket: socket.socket, *, out: TextIO) -> int:
             signal.signal(sig, handler)
     if not server.started:
         error = app.state.runtime.startup_error
-        from server.viser_view import PortUnavailableError
-
         if isinstance(error, PortUnavailableError):  # taken between the check and viser
             print(f"{PROG} serve: error: {error}", file=sys.stderr)
             return 2

@@ -42,10 +42,8 @@ Speed: :meth:`ViserView.stats` reports the achieved update rate and the time per
 from __future__ import annotations
 
 import collections
-import errno
 import logging
 import math
-import socket
 import threading
 import time
 from typing import Any
@@ -59,6 +57,7 @@ from estimator_core.link_shape import (
     short_link_points,
     sled_points,
 )
+from server.ports import PortUnavailableError, check_port_free
 from server.telemetry import CHANNEL_INDEX, SAMPLE_RATE_HZ
 
 log = logging.getLogger(__name__)
@@ -98,54 +97,6 @@ NODE_NAMES: tuple[str, ...] = (
 )
 
 _MARKERS = ("ee_des", "ee_est", "ee_true")
-
-
-class PortUnavailableError(OSError):
-    """The requested port cannot be used (busy, not bindable, or the server moved off it)."""
-
-    def __init__(self, message: str, host: str, port: int, got_port: int | None = None):
-        super().__init__(message)
-        self.host = host
-        self.port = port
-        self.got_port = got_port
-
-    def __str__(self) -> str:
-        return str(self.args[0])
-
-
-def check_port_free(host: str, port: int, *, what: str = "viser port",
-                    option: str = "--viser-port") -> None:
-    """Raise :class:`PortUnavailableError` unless a TCP server could listen on ``port`` on every
-    address ``host`` resolves to (bound the way asyncio's servers bind: SO_REUSEADDR,
-    IPV6_V6ONLY; an address family the machine lacks is skipped, as asyncio does)."""
-    try:
-        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
-    except socket.gaierror as e:
-        raise PortUnavailableError(f"cannot resolve host {host!r} for the {what} {port}: {e}; "
-                                   f"choose another with --host", host, port) from None
-    bound = 0
-    for family, type_, proto, _, addr in dict.fromkeys(infos):
-        sock = socket.socket(family, type_, proto)
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            if family == socket.AF_INET6 and hasattr(socket, "IPPROTO_IPV6"):
-                sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 1)
-            sock.bind(addr)
-            sock.listen(1)
-            bound += 1
-        except OSError as e:
-            if e.errno == errno.EADDRINUSE:
-                raise PortUnavailableError(f"{what} {port} on {host} is in use; choose another "
-                                           f"with {option}", host, port) from None
-            if e.errno != errno.EADDRNOTAVAIL:
-                raise PortUnavailableError(f"cannot bind the {what} {port} on {host}: {e}; "
-                                           f"choose another with {option} (or --host)",
-                                           host, port) from None
-        finally:
-            sock.close()
-    if bound == 0:
-        raise PortUnavailableError(f"cannot bind the {what} {port} on {host}: no local address "
-                                   f"(choose another with --host)", host, port)
 
 
 class _Trail:

@@ -11,12 +11,12 @@ import shutil
 import socket
 import subprocess
 import sys
-import time
 import urllib.error
 import urllib.request
 from pathlib import Path
 
 import pytest
+from _support import wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
 ARTIFACTS = ROOT / "test-artifacts"
@@ -36,16 +36,6 @@ def _free_port() -> int:
 def _get(url: str, timeout: float = 5.0):
     with urllib.request.urlopen(url, timeout=timeout) as r:
         return r.status, json.loads(r.read())
-
-
-def _wait(pred, timeout: float, what: str, interval: float = 0.1):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        time.sleep(interval)
-    raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
 
 
 @pytest.fixture(scope="module")
@@ -73,7 +63,7 @@ def server():
             return False
 
     try:
-        _wait(healthy, START_TIMEOUT, "flexrig serve to become healthy", 0.5)
+        wait_for(healthy, "flexrig serve to become healthy", START_TIMEOUT, 0.5)
         yield base, proc
     finally:
         proc.terminate()
@@ -141,7 +131,7 @@ def test_trajectory_from_the_form_and_a_server_422(page, server):
         s = _get(base + "/api/state")[1]
         return s["mode"] == "idle" and s["commanded_pose"] == [0.45, 0.78] and s
 
-    s = _wait(arrived, 30.0, "the motion to end at (0.45, 0.78)")
+    s = wait_for(arrived, "the motion to end at (0.45, 0.78)", 30.0, 0.1)
     assert s["k"] > k_before
     # far too fast for the drives: the server's 422 message is shown, nothing moves
     page.fill("#line-end-x", "0.55")

@@ -45,15 +45,6 @@ def assert_rows_of(read) -> None:
     np.testing.assert_array_equal(read.rows, read.k[:, None] * 1000.0 + np.arange(C))
 
 
-@pytest.fixture
-def ring():
-    r = TelemetryRing.create(capacity=12000)
-    yield r
-    r.close()
-    r.unlink()
-
-
-
 def wait_for(predicate, timeout: float = 60.0, what: str = "condition"):
     return _wait_for(predicate, what, timeout)
 

@@ -32,6 +32,8 @@ from estimator_core.modes import modal_basis
 from rig_emulator.closedloop import ClosedLoopConfig
 from rig_emulator.emulator import EmulatorConfig
 from server import viser_view
+from server.ports import bind_socket
+from server.settings import SettingsError
 from server.telemetry import CHANNEL_INDEX as CI
 from server.telemetry import TELEMETRY_CHANNELS, TelemetryRing
 from server.viser_view import (
@@ -60,14 +62,6 @@ def bases():
     emu, dae = CONFIG.emulator, CONFIG.estimator.dae
     return {"true": modal_basis(emu.truth_rig, emu.family, emu.n_modes),
             "est": modal_basis(emu.rig, dae.family, dae.n_modes)}
-
-
-@pytest.fixture
-def ring():
-    r = TelemetryRing.create(capacity=20000)
-    yield r
-    r.close()
-    r.unlink()
 
 
 class FakeClient:
@@ -380,7 +374,7 @@ def test_busy_port_is_a_clear_error(make_view):
         with pytest.raises(PortUnavailableError) as err:
             view.start()
         assert str(err.value) == (f"viser port {port} on {HOST} is in use; choose another "
-                                  f"with --viser-port")
+                                  f"with --viser-port (another flexrig serve?)")
         assert view.server is None and not view.running and view.port is None
 
 
@@ -408,7 +402,12 @@ def test_check_port_free(monkeypatch):
         with pytest.raises(PortUnavailableError, match="HTTP port .* is in use; choose another "
                                                        "with --port"):
             check_port_free(HOST, port, what="HTTP port", option="--port")
-    with pytest.raises(PortUnavailableError, match="cannot resolve host"):
+        with pytest.raises(PortUnavailableError, match="HTTP port .* is in use; choose another "
+                                                       "with --port") as err:
+            bind_socket(HOST, port, "--port")  # the HTTP port's check: the same error
+        assert isinstance(err.value, SettingsError) and isinstance(err.value, OSError)
+    with pytest.raises(PortUnavailableError, match="--host 'no-such-host.invalid': cannot "
+                                                   "resolve it"):
         check_port_free("no-such-host.invalid", port)
 
 

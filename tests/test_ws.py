@@ -8,12 +8,9 @@ least half of what is asked for) and waits poll with generous timeouts.
 
 from __future__ import annotations
 
-import base64
 import math
-import os
 import re
 import socket
-import struct
 import threading
 import time
 from contextlib import asynccontextmanager
@@ -38,6 +35,7 @@ from server.ws import (
     same_origin,
     tune_listen_socket,
 )
+from server.ws_client import RawClient
 
 START_TIMEOUT = 900.0
 TOKEN = "s3cret-token"
@@ -143,71 +141,6 @@ def closed_with(ws, timeout: float = 10.0) -> tuple[int, str, list[dict]]:
     rcvd = info.value.rcvd
     assert rcvd is not None, "closed without a close frame"
     return rcvd.code, rcvd.reason, got
-
-
-# ----------------------------------------------------------------------------- raw client
-
-
-class RawClient:
-    """A minimal WebSocket client on a plain socket with a tiny receive buffer, so that a
-    client which stops reading fills the server's buffers quickly."""
-
-    def __init__(self, port: int, path: str, rcvbuf: int = 4096):
-        self.sock = socket.socket()
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
-        self.sock.settimeout(10.0)
-        self.sock.connect(("127.0.0.1", port))
-        key = base64.b64encode(os.urandom(16)).decode()
-        self.sock.sendall((f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n"
-                           f"Upgrade: websocket\r\nConnection: Upgrade\r\n"
-                           f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n")
-                          .encode())
-        self.buf = b""
-        while b"\r\n\r\n" not in self.buf:
-            self._fill()
-        head, self.buf = self.buf.split(b"\r\n\r\n", 1)
-        assert head.startswith(b"HTTP/1.1 101"), head
-
-    def _fill(self) -> None:
-        chunk = self.sock.recv(65536)
-        if not chunk:
-            raise ConnectionError("closed by the server")
-        self.buf += chunk
-
-    def _take(self, n: int) -> bytes:
-        while len(self.buf) < n:
-            self._fill()
-        out, self.buf = self.buf[:n], self.buf[n:]
-        return out
-
-    def _send(self, opcode: int, payload: bytes) -> None:
-        mask = os.urandom(4)
-        n = len(payload)
-        head = bytes([0x80 | opcode]) + (bytes([0x80 | n]) if n < 126
-                                         else bytes([0x80 | 126]) + struct.pack("!H", n))
-        body = bytes(b ^ mask[i % 4] for i, b in enumerate(payload))
-        self.sock.sendall(head + mask + body)
-
-    def recv(self) -> dict:
-        """The next text message as JSON (pings answered, other control frames skipped)."""
-        while True:
-            b0, b1 = self._take(2)
-            n = b1 & 0x7F
-            if n == 126:
-                n = struct.unpack("!H", self._take(2))[0]
-            elif n == 127:
-                n = struct.unpack("!Q", self._take(8))[0]
-            payload = self._take(n)
-            opcode = b0 & 0x0F
-            if opcode == 0x1:
-                return orjson.loads(payload)
-            if opcode == 0x8:
-                raise ConnectionError(f"closed by the server: {payload!r}")
-            if opcode == 0x9:
-                self._send(0xA, payload)
-
-    def close(self) -> None:
-        self.sock.close()
 
 
 # ----------------------------------------------------------------------------- tests
@@ -432,7 +365,7 @@ def stall_once(client, port: int, stall: float, counted: dict) -> tuple[int, int
     o0 = client.stats()["overruns"]
     time.sleep(stall)  # control window: no stalled client
     control = client.stats()["overruns"] - o0
-    raw = RawClient(port, "/ws/telemetry")
+    raw = RawClient(f"ws://127.0.0.1:{port}/ws/telemetry", timeout=10.0)
     try:
         assert raw.recv()["type"] == "hello"
         for _ in range(3):
