@@ -61,7 +61,7 @@ def serve_internal(port: int, speed: float) -> None:
     import uvicorn
     from fastapi import FastAPI
 
-    from server.loop_process import LoopProcess
+    from server.loop import LoopProcess
     from server.ws import TelemetryHub, add_telemetry_route, tune_listen_socket
 
     lp = LoopProcess(speed=speed)
@@ -482,7 +482,7 @@ def deflater():
 
 
 def encode_bench(repeats: int = 300) -> dict:
-    from server.loop_process import LoopProcess
+    from server.loop import LoopProcess
     from server.telemetry import TELEMETRY_CHANNELS
     from server.ws import DEFAULT_CHANNELS, FrameEncoder
 

@@ -109,7 +109,7 @@ class Runtime:
         from estimator_core.controller import ControllerParameters
         from rig_emulator.closedloop import ClosedLoopConfig
         from server import planning
-        from server.loop_process import LoopProcess
+        from server.loop import LoopProcess
 
         if self.process is None:
             # in mode paper+damping (its gains: P 10, D 10, K 6), switched off: switching it
@@ -179,7 +179,7 @@ async def loop_command(runtime: Runtime, name: str, **kwargs: Any) -> dict:
 def create_app(settings: Settings, *, loop=None, web_dir: Path | None = None,
                on_ready: Callable[[Runtime], None] | None = None) -> FastAPI:
     """The app of one server. ``loop``: share an already started
-    :class:`server.loop_process.LoopProcess` instead of starting one (left running on
+    :class:`server.loop.LoopProcess` instead of starting one (left running on
     shutdown). ``web_dir``: the dashboard's files (default ``web/``). ``on_ready``: called
     once everything has started."""
     runtime = Runtime(settings, loop)
@@ -347,7 +347,7 @@ def _add_api_routes(app: FastAPI, runtime: Runtime, authorized: Callable) -> Non
     @app.get("/api/config", response_model=ConfigReply, tags=["state"])
     async def config() -> dict:
         """What a client needs to know: 3D view port, token, telemetry channels, loop."""
-        from server.loop_process import BATCH, PERIOD_S
+        from server.loop import BATCH, PERIOD_S
         from server.telemetry import SAMPLE_RATE_HZ, TELEMETRY_CHANNELS
 
         s = runtime.loop_settings

@@ -17,7 +17,7 @@ from typing import Any
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8000
 DEFAULT_VISER_PORT = 8080
-SPEED_RANGE = (0.01, 100.0)  # server.loop_process.LoopSettings
+SPEED_RANGE = (0.01, 100.0)  # server.loop.LoopSettings
 LOCAL_HOSTS = frozenset({"localhost", "localhost.localdomain", "ip6-localhost"})
 TOKEN_MIN_LENGTH = 8
 

@@ -4,7 +4,7 @@ estimated / true end-effector markers with bounded trails.
 
 Runs in the web server process (the parent), never in the real-time loop: a daemon thread
 reads the newest telemetry rows through ``client.reader(start="now")`` (a
-:class:`server.loop_process.LoopClient`, or anything with that ``reader`` method), computes the
+:class:`server.loop.LoopClient`, or anything with that ``reader`` method), computes the
 link shapes with :mod:`estimator_core.link_shape` and updates the viser scene nodes at
 ``rate_hz`` (25 Hz by default). The mode-shape bases are built once, from the loop's config:
 the truth's ``modal_basis(emulator.truth_rig, emulator.family, emulator.n_modes)`` and the

@@ -338,7 +338,7 @@ class _Client:
 class TelemetryHub:
     """Frames of the loop's telemetry for any number of WebSocket clients.
 
-    ``client``: a :class:`server.loop_process.LoopClient` (``reader``, ``stats``, optionally
+    ``client``: a :class:`server.loop.LoopClient` (``reader``, ``stats``, optionally
     ``events_since``). ``max_lag_s``: a client whose next frame is older than this skips
     ahead (and the group readers skip samples older than this). ``max_unacked``: frames in
     flight per client in ack mode. ``stall_close_s``: a client whose send stays blocked this
