@@ -26,16 +26,11 @@ from estimator_core.controller import CONTROLLER_MODES, FEEDTHROUGH_SOURCES
 from estimator_core.modes import MAX_MODES, MODE_FAMILIES
 from estimator_core.params import RigParameters
 from estimator_core.shaping import SHAPER_KINDS
-from estimator_core.trajectories import (
-    CircleTrajectory,
-    LineTrajectory,
-    PointToPointTrajectory,
-    validate_trajectory,
-)
+from estimator_core.trajectories import validate_trajectory
 from server.jsonable import jsonable as _jsonable
+from server.planning import TRAJECTORY_TYPES, TrajectorySpec, trajectory_from_spec
 
 PROG = "flexrig"
-TRAJECTORY_TYPES = ("line", "circle", "p2p")
 SENSOR_PROFILES = ("default", "clean")
 DRIVE_MODES = ("servo", "ideal")
 SCALE_RANGE = (0.5, 2.0)
@@ -497,19 +492,8 @@ def _trajectory_from_args(args: argparse.Namespace):
                         f"--trajectory {kind} takes {takes}")
     opts = {name: (getattr(args, name) if getattr(args, name) is not None else default)
             for name, default in TRAJECTORY_DEFAULTS[kind].items()}
-    hold = opts["hold"]
     try:
-        if kind == "line":
-            traj = LineTrajectory(start=opts["start"], end=opts["end"],
-                                  duration=opts["duration"], hold_before=hold, hold_after=hold)
-        elif kind == "circle":
-            traj = CircleTrajectory(center=opts["center"], radius=opts["radius"],
-                                    duration=opts["duration"], turns=opts["turns"],
-                                    hold_before=hold, hold_after=hold)
-        else:
-            traj = PointToPointTrajectory(waypoints=opts["waypoints"],
-                                          duration=opts["duration"], hold_before=hold,
-                                          hold_after=hold)
+        traj = trajectory_from_spec(TrajectorySpec(type=kind, **opts))
         _check_rest_poses(kind, traj)
         validate_trajectory(RigParameters(), traj)
     except ValueError as err:  # TrajectoryError, KinematicsError, ParameterError

@@ -44,6 +44,41 @@ _FIELDS = {
 }
 
 
+@dataclass(frozen=True)
+class TrajectorySpec:
+    """One motion as both front ends describe it -- the CLI's options and the body of
+    ``POST /api/trajectories`` -- once each has checked its own input and filled in its
+    defaults: ``type`` (one of :data:`TRAJECTORY_TYPES`), the fields of that type (m, s), the
+    holds before and after (``hold``). ``start_angle`` (rad) places a circle's first point."""
+
+    type: str
+    duration: float
+    hold: float = 0.0
+    start: tuple[float, float] | None = None  # line
+    end: tuple[float, float] | None = None  # line
+    center: tuple[float, float] | None = None  # circle
+    radius: float | None = None  # circle
+    turns: float = 1.0  # circle
+    start_angle: float = math.pi / 2  # circle: the top
+    waypoints: tuple[tuple[float, float], ...] | None = None  # p2p
+
+
+def trajectory_from_spec(spec: TrajectorySpec):
+    """The trajectory object of ``spec`` -- the one place a motion is built from a
+    description (the CLI and the planner). Raises TrajectoryError / ParameterError (their
+    messages say what is wrong) and ValueError for an unknown type."""
+    hold = dict(hold_before=spec.hold, hold_after=spec.hold)
+    if spec.type == "line":
+        return LineTrajectory(start=spec.start, end=spec.end, duration=spec.duration, **hold)
+    if spec.type == "circle":
+        return CircleTrajectory(center=spec.center, radius=spec.radius, duration=spec.duration,
+                                turns=spec.turns, start_angle=spec.start_angle, **hold)
+    if spec.type == "p2p":
+        return PointToPointTrajectory(waypoints=spec.waypoints, duration=spec.duration, **hold)
+    raise ValueError(f"trajectory type must be one of {list(TRAJECTORY_TYPES)}, got "
+                     f"{spec.type!r}")
+
+
 class TrajectoryRejected(ValueError):
     """The request is invalid or infeasible (HTTP 422); nothing was changed."""
 
@@ -158,8 +193,8 @@ class TrajectoryPlanner:
                     raise TrajectoryRejected(
                         f"the rig is already at {pose_text(tail_pose)} m: a line needs an end "
                         f"point different from its start (send another \"end\")")
-                traj = LineTrajectory(start=start, end=end,
-                                      duration=duration, hold_before=hold, hold_after=hold)
+                traj = trajectory_from_spec(TrajectorySpec(
+                    "line", duration, hold, start=start, end=end))
             elif kind == "circle":
                 center = _point(spec["center"], "center")
                 # the first point defaults to the tail pose: the circle starts at the angle of
@@ -167,12 +202,11 @@ class TrajectoryPlanner:
                 # circle; the top, like the CLI, when it is the center itself)
                 dx, dy = tail_pose[0] - center[0], tail_pose[1] - center[1]
                 angle = math.atan2(dy, dx) if math.hypot(dx, dy) > 1e-12 else math.pi / 2
-                traj = CircleTrajectory(
-                    center=center,
+                traj = trajectory_from_spec(TrajectorySpec(
+                    "circle", duration, hold, center=center,
                     radius=_number(spec["radius"], "radius", positive=True, unit="m"),
-                    duration=duration,
                     turns=_number(spec.get("turns", 1.0), "turns", positive=True, unit="turns"),
-                    start_angle=angle, hold_before=hold, hold_after=hold)
+                    start_angle=angle))
             else:
                 wps = spec["waypoints"]
                 if not isinstance(wps, (list, tuple)) or not 2 <= len(wps) <= MAX_WAYPOINTS:
@@ -181,8 +215,8 @@ class TrajectoryPlanner:
                 pts = tuple(_point(w, f"waypoints[{i}]") for i, w in enumerate(wps))
                 if _distance(pts[0], tail_pose) <= POSE_TOLERANCE_M:
                     pts = (tuple(tail_pose), *pts[1:])
-                traj = PointToPointTrajectory(waypoints=pts, duration=duration,
-                                              hold_before=hold, hold_after=hold)
+                traj = trajectory_from_spec(TrajectorySpec("p2p", duration, hold,
+                                                           waypoints=pts))
         except (TrajectoryError, ParameterError) as err:
             raise TrajectoryRejected(str(err)) from err
         return kind, traj

@@ -48,7 +48,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-SAMPLE_RATE_HZ = 4000.0  # 1 / T, T = 0.25 ms
+from estimator_core.params import RigParameters
+
+SAMPLE_RATE_HZ = 1.0 / RigParameters.T  # the rig's sample time T (0.25 ms): 4 kHz
 DEFAULT_RING_SECONDS = 30.0
 MAX_DRAWN_MODES = 10  # estimator_core.modes.MAX_MODES
 
