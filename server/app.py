@@ -54,6 +54,21 @@ from server.api_models import (
     given_fields,
 )
 from server.jsonable import jsonable as _jsonable
+from server.protocol import (
+    ClearFault,
+    Command,
+    GetGains,
+    GetState,
+    LoopState,
+    Reply,
+    ResetEstimator,
+    SetController,
+    SetEstimator,
+    SetGains,
+    StartTrajectory,
+    Stop,
+    to_plain,
+)
 from server.settings import Settings
 
 log = logging.getLogger("flexrig.server")
@@ -158,19 +173,25 @@ def _client(runtime: Runtime):
     return client
 
 
-async def loop_command(runtime: Runtime, name: str, **kwargs: Any) -> dict:
-    """Send one command to the loop (in the thread pool); its reply or an ApiError."""
+async def loop_command(runtime: Runtime, command: Command) -> Reply:
+    """Send one command (:mod:`server.protocol`) to the loop (in the thread pool); its
+    applied reply or an ApiError."""
     client = _client(runtime)
     try:
-        reply = await run_in_threadpool(client.command, name, COMMAND_TIMEOUT_S, **kwargs)
+        reply = await run_in_threadpool(client.request, command, COMMAND_TIMEOUT_S)
     except TimeoutError as err:
-        raise ApiError(504, "timeout", f"the loop did not answer {name!r}: {err}") from None
+        raise ApiError(504, "timeout", f"the loop did not answer {command.name!r}: "
+                                       f"{err}") from None
     except RuntimeError as err:
         raise ApiError(503, "unavailable", f"{err}; restart the server") from None
-    if reply.get("ok"):
+    if reply.ok:
         return reply
-    status, kind = REPLY_STATUS.get(reply.get("kind"), (500, "internal"))
-    raise ApiError(status, kind, str(reply.get("error") or f"{name} failed"))
+    status, kind = REPLY_STATUS.get(reply.kind, (500, "internal"))
+    raise ApiError(status, kind, str(reply.error or f"{command.name} failed"))
+
+
+async def loop_state(runtime: Runtime) -> LoopState:
+    return (await loop_command(runtime, GetState())).result
 
 
 # ----------------------------------------------------------------------------- app
@@ -250,88 +271,88 @@ def _add_api_routes(app: FastAPI, runtime: Runtime, authorized: Callable) -> Non
         infeasible (checked first); 409: the start is not the commanded pose (use
         "approach": true) or a motion runs (use "queue": true)."""
         planning = runtime.planning
-        state = (await loop_command(runtime, "get_state"))["result"]
+        state = await loop_state(runtime)
         try:
             plan = await run_in_threadpool(runtime.planner.plan, body.spec(),
-                                           tuple(state["tail_pose"]), approach=body.approach)
+                                           state.tail_pose, approach=body.approach)
         except planning.TrajectoryRejected as err:
             reason = str(err).removeprefix("trajectory: ")
             raise ApiError(422, "rejected", f"invalid {body.type} trajectory: {reason}") from None
         except planning.PoseConflict as err:
             raise ApiError(409, "conflict", str(err)) from None
-        reply = await loop_command(runtime, "start_trajectory", plan=plan, queue=body.queue)
+        reply = await loop_command(runtime, StartTrajectory(plan=plan, queue=body.queue))
         return applied(reply)
 
     @app.post("/api/stop", response_model=AppliedReply, tags=["motion"], **mutating)
     async def stop(body: Annotated[StopRequest | None, Body()] = None) -> dict:
         """Stop smoothly along the path, at rest after ``duration``; drops the queue."""
         kwargs = given_fields(body) if body is not None else {}
-        reply = await loop_command(runtime, "stop", **kwargs)
+        reply = await loop_command(runtime, Stop(**kwargs))
         return applied(reply)
 
     @app.post("/api/home", response_model=TrajectoryReply, tags=["motion"], **mutating)
     async def home() -> dict:
         """Move to the home pose (0.40, 0.80) m; 409 while a motion runs."""
         planning = runtime.planning
-        state = (await loop_command(runtime, "get_state"))["result"]
-        if state.get("mode") == "running" or state.get("trajectory") or state.get("queue"):
+        state = await loop_state(runtime)
+        if state.mode == "running" or state.trajectory or state.queue:
             raise ApiError(409, "conflict", "a trajectory is running; wait until it ends or "
                                             "POST /api/stop first")
         try:
-            plan = await run_in_threadpool(runtime.planner.plan_home, tuple(state["tail_pose"]))
+            plan = await run_in_threadpool(runtime.planner.plan_home, state.tail_pose)
         except planning.TrajectoryRejected as err:
             raise ApiError(422, "rejected", f"cannot go home: {err}") from None
         if plan is None:
-            return {"k": state["k"], "already_home": True, "trajectory": None}
-        reply = await loop_command(runtime, "start_trajectory", plan=plan, queue=False)
+            return {"k": state.k, "already_home": True, "trajectory": None}
+        reply = await loop_command(runtime, StartTrajectory(plan=plan, queue=False))
         return applied(reply, already_home=False)
 
     @app.get("/api/state", response_model=StateReply, tags=["state"])
     async def get_state() -> dict:
         """Sample index, time, mode (idle/running/fault), trajectory and queue, controller,
         gains, estimator health and the loop statistics."""
-        reply = await loop_command(runtime, "get_state")
+        state = await loop_state(runtime)
         view = runtime.viser
-        return _jsonable({**reply["result"], "loop": _client(runtime).stats(),
+        return _jsonable({**to_plain(state), "loop": _client(runtime).read_stats().as_dict(),
                           "view": None if view is None else view.exaggeration_state()})
 
     @app.get("/api/gains", response_model=GainsReply, tags=["controller"])
     async def get_gains() -> dict:
-        return _jsonable((await loop_command(runtime, "get_gains"))["result"])
+        return _jsonable(to_plain((await loop_command(runtime, GetGains())).result))
 
     @app.put("/api/gains", response_model=AppliedGainsReply, tags=["controller"], **mutating)
     async def put_gains(body: GainsUpdate) -> dict:
         """Set any subset of the gains and corners; bounds in the schema."""
         values = _require_some(body)
-        reply = await loop_command(runtime, "set_gains", **values)
+        reply = await loop_command(runtime, SetGains(**values))
         return applied(reply)
 
     @app.post("/api/controller", response_model=AppliedReply, tags=["controller"], **mutating)
     async def set_controller(body: ControllerUpdate) -> dict:
         """Switch the end-effector controller on or off (optionally change its mode; without
         one the current mode is kept: the service starts in paper+damping, switched off)."""
-        reply = await loop_command(runtime, "set_controller", **given_fields(body))
+        reply = await loop_command(runtime, SetController(**given_fields(body)))
         return applied(reply)
 
     @app.put("/api/estimator", response_model=AppliedReply, tags=["estimator"], **mutating)
     async def put_estimator(body: EstimatorUpdate) -> dict:
         """Retune the estimator (any subset; the others keep their values)."""
         values = _require_some(body)
-        reply = await loop_command(runtime, "set_estimator", **values)
+        reply = await loop_command(runtime, SetEstimator(**values))
         return applied(reply)
 
     @app.post("/api/estimator/reset", response_model=AppliedReply, tags=["estimator"],
               **mutating)
     async def reset_estimator() -> dict:
         """Restart the estimator from the current measurements."""
-        reply = await loop_command(runtime, "reset_estimator")
+        reply = await loop_command(runtime, ResetEstimator())
         return applied(reply)
 
     @app.post("/api/fault/clear", response_model=AppliedReply, tags=["controller"],
               **mutating)
     async def clear_fault() -> dict:
         """Clear a latched fault, so the controller can be switched on again."""
-        reply = await loop_command(runtime, "clear_fault")
+        reply = await loop_command(runtime, ClearFault())
         return applied(reply)
 
     @app.get("/api/health", response_model=HealthReply, tags=["state"],
@@ -379,10 +400,9 @@ def _methods_of(app: FastAPI, path: str) -> list[str]:
     return sorted(methods - {"HEAD"})
 
 
-def applied(reply: dict, **extra: Any) -> dict:
+def applied(reply: Reply, **extra: Any) -> dict:
     """The body of an applied command: ``k`` (the sample it took effect at) and its result."""
-    result = reply.get("result") or {}
-    return _jsonable({"k": reply["k"], **extra, **result})
+    return _jsonable({"k": reply.k, **extra, **(to_plain(reply.result) or {})})
 
 
 def _require_some(body) -> dict:
@@ -401,11 +421,14 @@ def _health(runtime: Runtime) -> dict:
     if client is None or process is None or not process.is_alive():
         return {**base, "ok": False, "heartbeat_age_s": None, "loop_state": "stopped",
                 "message": "the loop process is not running"}
-    stats = client.stats()
-    age, state = stats["heartbeat_age_s"], stats["state"]
+    stats = client.read_stats()
+    age, state = stats.heartbeat_age_s, stats.state
     if state != "running":
         return {**base, "ok": False, "heartbeat_age_s": age, "loop_state": state,
                 "message": f"the loop is {state}, not running"}
+    if age is None:
+        return {**base, "ok": False, "heartbeat_age_s": age, "loop_state": state,
+                "message": "the loop has not published a heartbeat: the loop is stalled"}
     if not age <= limit:
         return {**base, "ok": False, "heartbeat_age_s": age, "loop_state": state,
                 "message": f"the loop's heartbeat is {age * 1e3:.0f} ms old (at most "

@@ -41,6 +41,7 @@ A slow reader never blocks the writer: :meth:`RingReader.read_new` skips ahead t
 
 from __future__ import annotations
 
+import hashlib
 import os
 import time
 from multiprocessing import shared_memory
@@ -317,32 +318,58 @@ class RingReader:
 # ------------------------------------------------------------------------------ records
 
 
+class LayoutMismatch(ValueError):
+    """A shared record written with another layout than the reader's."""
+
+
 class SharedRecord:
     """A few named float64 values in shared memory, one writer, consistent snapshots by a
     seqlock: the writer makes the sequence odd, writes, makes it even; a reader retries while
-    it is odd or changed during its copy (same x86 ordering argument as the ring)."""
+    it is odd or changed during its copy (same x86 ordering argument as the ring).
 
-    def __init__(self, shm: shared_memory.SharedMemory, fields: tuple[str, ...], owner: bool):
+    Header (64 bytes): int64 sequence, int64 layout hash. The creator stores ``layout_hash``
+    (default: a hash of the field names); :meth:`attach` refuses a record whose hash or size
+    differs from the layout it expects (:class:`LayoutMismatch`)."""
+
+    def __init__(self, shm: shared_memory.SharedMemory, fields: tuple[str, ...], owner: bool,
+                 layout_hash: int | None = None):
+        self.fields = tuple(fields)
+        self.layout_hash = names_hash(self.fields) if layout_hash is None else int(layout_hash)
+        if shm.size < 64 + 8 * len(self.fields):
+            _detach(shm)
+            raise LayoutMismatch(f"shared record {shm.name!r} holds fewer values than the "
+                                 f"{len(self.fields)} this reader expects")
         self._shm = shm
         self.owner = owner
-        self.fields = tuple(fields)
         self.index = {f: i for i, f in enumerate(self.fields)}
         self._seq = np.ndarray((1,), dtype=np.int64, buffer=shm.buf, offset=0)
+        self._hash = np.ndarray((1,), dtype=np.int64, buffer=shm.buf, offset=8)
         self._values = np.ndarray((len(self.fields),), dtype=np.float64, buffer=shm.buf,
                                   offset=64)
         self.local = np.zeros(len(self.fields))  # the writer's staging copy
 
     @classmethod
-    def create(cls, fields: tuple[str, ...]) -> SharedRecord:
+    def create(cls, fields: tuple[str, ...], layout_hash: int | None = None) -> SharedRecord:
         shm = shared_memory.SharedMemory(create=True, size=64 + 8 * len(fields))
-        rec = cls(shm, fields, owner=True)
+        rec = cls(shm, fields, owner=True, layout_hash=layout_hash)
         rec._seq[0] = 0
+        rec._hash[0] = rec.layout_hash
         rec._values[:] = np.nan
         return rec
 
     @classmethod
-    def attach(cls, name: str, fields: tuple[str, ...]) -> SharedRecord:
-        return cls(shared_memory.SharedMemory(name=name, create=False), fields, owner=False)
+    def attach(cls, name: str, fields: tuple[str, ...],
+               layout_hash: int | None = None) -> SharedRecord:
+        rec = cls(shared_memory.SharedMemory(name=name, create=False), fields, owner=False,
+                  layout_hash=layout_hash)
+        stored = int(rec._hash[0])
+        if stored != rec.layout_hash:
+            rec.close()
+            raise LayoutMismatch(f"shared record {name!r} has layout hash {stored:#x}, this "
+                                 f"reader expects {rec.layout_hash:#x}: the writer and the "
+                                 f"reader run different versions of its layout (restart "
+                                 f"both)")
+        return rec
 
     @property
     def name(self) -> str:
@@ -379,11 +406,17 @@ class SharedRecord:
                 time.sleep(50e-6)
 
     def close(self) -> None:
-        self._seq = self._values = None  # release the buffer exports first
+        self._seq = self._hash = self._values = None  # release the buffer exports first
         _detach(self._shm)
 
     def unlink(self) -> None:
         _remove(self._shm)
+
+
+def names_hash(fields: tuple[str, ...]) -> int:
+    """63 bits of a SHA-256 of the field names (the default layout hash of a record)."""
+    return int.from_bytes(hashlib.sha256(",".join(fields).encode()).digest()[:8],
+                          "little") >> 1
 
 
 def _detach(shm) -> None:

@@ -43,6 +43,7 @@ import numpy as np
 import orjson
 from starlette.websockets import WebSocket
 
+from server.protocol import Event
 from server.telemetry import LOOP_MODES, SAMPLE_RATE_HZ, TELEMETRY_CHANNELS
 
 log = logging.getLogger("flexrig.ws")
@@ -79,10 +80,9 @@ DEFAULT_CHANNELS: tuple[str, ...] = tuple(c for c in WS_CHANNELS if c != "shape"
 INT_FIELDS = frozenset({"controller_enabled", "controller_mode_code", "flags", "loop_mode_code"})
 #: Ring column of a field whose name differs from it; ``err_est_true`` is computed.
 _SOURCE = {"err_des_true": "err_true"}
-#: The per-frame ``stats`` object (from LoopClient.stats()).
+#: The per-frame ``stats`` object (fields of LoopClient.read_stats(), normalised there).
 FRAME_STATS = ("state", "sample_index", "rtf_last", "rtf_min", "overruns", "lateness_p99_ms",
                "compute_us_per_sample", "heartbeat_age_s")
-_INT_STATS = frozenset({"sample_index", "overruns"})
 _JSON_OPTS = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS
 
 
@@ -463,19 +463,12 @@ class TelemetryHub:
         if now - t < 0.005:
             return cached
         try:
-            s = self.client.stats()
+            s = self.client.read_stats()
         except Exception as err:  # the loop is gone or its record is stuck
             out: dict[str, Any] = {k: None for k in FRAME_STATS}
             out["state"] = f"unavailable: {type(err).__name__}"
         else:
-            out = {}
-            for k in FRAME_STATS:
-                v = s.get(k)
-                if k in _INT_STATS and isinstance(v, (int, float)) and math.isfinite(v):
-                    v = int(v)
-                elif isinstance(v, float) and not math.isfinite(v):
-                    v = None
-                out[k] = v
+            out = {k: getattr(s, k) for k in FRAME_STATS}
         self._stats_cache = (now, out)
         return out
 
@@ -785,7 +778,10 @@ class TelemetryHub:
 
 
 def _safe_event(ev: Any) -> dict:
-    """An event as a dict that encodes (odd values become strings, once, on arrival)."""
+    """An event as a dict that encodes: a :class:`server.protocol.Event` (JSON-safe since the
+    loop made it) as it is; anything else with odd values as strings, once, on arrival."""
+    if isinstance(ev, Event):
+        return ev.to_json()
     if not isinstance(ev, dict):
         ev = {"type": "unknown", "value": ev}
     try:

@@ -497,7 +497,7 @@ def test_gains_outside_the_box_need_allow_unstable_and_show_a_warning(api):
     c = state(api)["controller"]
     assert c["allow_unstable"] is True and c["warning"] == r.json()["warning"]
     client = api.app.state.runtime.client
-    _wait_for(lambda: any(e.get("type") == "unstable_gains" and e.get("D") == bad["D"]
+    _wait_for(lambda: any(e.type == "unstable_gains" and e.payload.get("D") == bad["D"]
                          for e in client.events_since(0)[0]), "the unstable_gains event")
     # other gains can change meanwhile; P, D back inside the box clear the warning
     assert api.put("/api/gains", json={"K": 7.0}).json()["warning"] is not None

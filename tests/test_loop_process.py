@@ -22,9 +22,21 @@ from _support import wait_for as _wait_for
 from estimator_core.params import HOME_POSE
 from server.loop_process import GAIN_NAMES, LoopCore, LoopProcess
 from server.planning import TrajectoryPlanner
+from server.protocol import (
+    STATS_FIELDS,
+    STATS_LAYOUT_HASH,
+    ClearFault,
+    FaultCleared,
+    GetState,
+    LoopStats,
+    Ready,
+    SetController,
+    command_from,
+)
 from server.telemetry import (
     CHANNEL_INDEX,
     TELEMETRY_CHANNELS,
+    LayoutMismatch,
     SharedRecord,
     TelemetryRing,
 )
@@ -220,13 +232,45 @@ def loop():
     assert lp.stop() == 0
 
 
+def test_the_statistics_record_checks_its_layout_and_is_normalised_once():
+    """The record stores the layout hash of LoopStats; a reader with another layout (or a
+    record of another size) refuses to attach; a snapshot is normalised in one place."""
+    rec = SharedRecord.create(STATS_FIELDS, STATS_LAYOUT_HASH)
+    try:
+        with pytest.raises(LayoutMismatch, match="layout hash"):
+            SharedRecord.attach(rec.name, STATS_FIELDS, STATS_LAYOUT_HASH ^ 1)
+        with pytest.raises(LayoutMismatch, match="layout hash"):
+            SharedRecord.attach(rec.name, STATS_FIELDS)  # the names' hash, not the layout's
+        with pytest.raises(LayoutMismatch, match="fewer values"):
+            SharedRecord.attach(rec.name, (*STATS_FIELDS, "extra"), STATS_LAYOUT_HASH)
+        reader = SharedRecord.attach(rec.name, STATS_FIELDS, STATS_LAYOUT_HASH)
+        fresh = LoopStats.from_record(reader.snapshot(), time.monotonic())
+        assert fresh.state == "starting" and fresh.overruns == 0 and fresh.fault is False
+        assert fresh.rtf_last is None and fresh.heartbeat_age_s is None
+        ix = rec.index
+        rec.local[:] = np.nan
+        for name, v in (("state", 2), ("overruns", 3), ("fault", 1), ("heartbeat", 5.0),
+                        ("controller_mode_code", 0), ("scheduling_code", 1)):
+            rec.local[ix[name]] = v
+        rec.publish()
+        s = LoopStats.from_record(reader.snapshot(), 6.5)
+        assert s.state == "running" and s.overruns == 3 and type(s.overruns) is int
+        assert s.fault is True and s.rtf_min is None and s.heartbeat_age_s == 1.5
+        assert s.controller_mode == "off" and s.scheduling == "nice"
+        assert list(s.as_dict())[:len(STATS_FIELDS)] == list(STATS_FIELDS)
+        reader.close()
+    finally:
+        rec.close()
+        rec.unlink()
+
+
 def stats_index(client) -> int:
     return client.stats()["sample_index"]
 
 
 def test_loop_starts_runs_and_publishes(loop):
     lp, client = loop
-    assert lp.ready_info["event"] == "ready" and lp.ready_info["sample_index"] == 40
+    assert isinstance(lp.ready_info, Ready) and lp.ready_info.sample_index == 40
     s = client.stats()
     assert s["state"] == "running" and s["pid"] == lp.pid and lp.is_alive()
     assert s["heartbeat_age_s"] < 5.0
@@ -356,10 +400,10 @@ def test_motions_queue_stop_and_home(loop, planner):
     st = client.command("get_state")["result"]
     assert st["commanded_pose"] == [0.43, 0.76] and st["trajectory"] is None
     events, _ = client.events_since(0)
-    kinds = [e["type"] for e in events]
+    kinds = [e.type for e in events]
     assert "trajectory_started" in kinds and "trajectory_finished" in kinds
-    started = [e for e in events if e["type"] == "trajectory_started"]
-    assert started[-1]["k"] == res["end_k"]
+    started = [e for e in events if e.type == "trajectory_started"]
+    assert started[-1].k == res["end_k"]
     # a smooth stop in the middle of a motion: at rest on the path, no step
     home = planner.plan_home(st["tail_pose"])
     go = client.command("start_trajectory", plan=home)
@@ -444,7 +488,7 @@ def test_loop_process_matches_an_offline_replay_and_stops_cleanly():
         while core.k < n:
             while pending and pending[0][0] == core.k:
                 _, name, kw = pending.pop(0)
-                assert core.command(name, kw)["ok"]
+                assert core.command(command_from(name, kw)).ok
             core.step(40)
         assert not pending
         offline = ring.read(0, n)
@@ -454,30 +498,30 @@ def test_loop_process_matches_an_offline_replay_and_stops_cleanly():
         # latches; switching on waits for clear_fault
         if core.fault:  # the motion may have saturated (a latched fault, same live/offline)
             assert core.saturated_samples > 0 and live.column("loop_mode_code").max() == 2
-            assert core.command("clear_fault", {})["ok"]
+            assert core.command(ClearFault()).ok
         if not core.loop.enabled:
-            assert core.command("set_controller", {"enabled": True})["ok"]
+            assert core.command(SetController(enabled=True)).ok
         assert core.loop.enabled
         n_faulted = core.fault_samples
         flags = np.array([0, 8, 0], dtype=np.int64)
         core._account(flags, np.zeros((3, 2)), np.zeros((3, 2)))
         assert core.fault and not core.loop.enabled and core.fault_samples == n_faulted + 1
-        refused = core.command("set_controller", {"enabled": True})
-        assert refused["ok"] is False and "clear_fault" in refused["error"]
-        assert core.command("clear_fault", {})["result"] == {"cleared": True}
-        assert core.command("set_controller", {"enabled": True})["ok"]
+        refused = core.command(SetController(enabled=True))
+        assert refused.ok is False and "clear_fault" in refused.error
+        assert core.command(ClearFault()).result == FaultCleared(cleared=True)
+        assert core.command(SetController(enabled=True)).ok
         core._account(np.zeros(2, dtype=np.int64), np.full((2, 2), np.nan), np.zeros((2, 2)))
         assert core.fault and not core.loop.enabled and core.flags_latched & 4
         # a saturated (clamped) command latches a fault too, visible in state and stream
-        assert core.command("clear_fault", {})["ok"] and core.mode == "idle"
-        assert core.command("set_controller", {"enabled": True})["ok"]
+        assert core.command(ClearFault()).ok and core.mode == "idle"
+        assert core.command(SetController(enabled=True)).ok
         core._account(np.array([0, 1], dtype=np.int64), np.zeros((2, 2)), np.zeros((2, 2)))
         assert core.fault and core.mode == "fault" and not core.loop.enabled
         assert core.saturated_samples >= 1 and core.fault_samples > n_faulted + 1
-        assert core.command("get_state", {})["result"]["mode"] == "fault"
+        assert core.command(GetState()).result.mode == "fault"
         core.step(40)
         assert set(ring.read(core.k - 40, core.k).column("loop_mode_code")) == {2.0}
-        assert any(e["type"] == "fault" and "saturated" in e["reason"]
+        assert any(e.type == "fault" and "saturated" in e.payload["reason"]
                    for e in core.take_events())
     finally:
         ring.close()

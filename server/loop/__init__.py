@@ -6,8 +6,9 @@ So the :class:`~rig_emulator.closedloop.ClosedLoop` runs in a child process that
 paces, applies commands and publishes:
 
 * telemetry, one row per sample, into a :class:`server.telemetry.TelemetryRing`;
-* loop statistics into a :class:`server.telemetry.SharedRecord` (:data:`STATS_FIELDS`);
-* command replies through a reply queue.
+* loop statistics into a :class:`server.telemetry.SharedRecord` (laid out by
+  :class:`server.protocol.LoopStats`);
+* command replies and events through a reply queue (the messages: :mod:`server.protocol`).
 
 One module per role:
 
@@ -15,7 +16,6 @@ One module per role:
   queue, events and telemetry rows (no pacing, no process);
 * :mod:`server.loop.pacing`: the child's side: :class:`LoopSettings`, the pacer,
   :func:`raise_priority` and the process's entry point;
-* :mod:`server.loop.stats`: the layout of the statistics record both sides share;
 * :mod:`server.loop.client`: :class:`LoopClient`, the parent's handle on a running loop;
 * :mod:`server.loop.process`: :class:`LoopProcess`, spawning and stopping the child.
 """
@@ -26,8 +26,6 @@ from server.loop.core import (
     ESTIMATOR_BOUNDS,
     FAULT_BITS,
     FLAG_FAULT,
-    GAIN_NAMES,
-    STOP_DURATION_S,
     CommandError,
     LoopCore,
 )
@@ -42,7 +40,7 @@ from server.loop.pacing import (
     raise_priority,
 )
 from server.loop.process import START_METHOD, LoopProcess
-from server.loop.stats import LOOP_STATES, SCHEDULING, STATS_FIELDS
+from server.protocol import GAIN_NAMES, LOOP_STATES, SCHEDULING, STATS_FIELDS, STOP_DURATION_S
 
 __all__ = [
     "BATCH", "ESTIMATOR_BOUNDS", "EVENT_HISTORY", "FAULT_BITS", "FLAG_FAULT", "GAIN_NAMES",

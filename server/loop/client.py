@@ -5,14 +5,21 @@ from __future__ import annotations
 
 import collections
 import itertools
-import math
 import queue
 import threading
 import time
-from typing import Any
 
-from estimator_core.controller import CONTROLLER_MODES
-from server.loop.stats import BOOL_STATS, INT_STATS, LOOP_STATES, SCHEDULING, STATS_FIELDS
+from server.protocol import (
+    STATS_FIELDS,
+    STATS_LAYOUT_HASH,
+    Command,
+    Event,
+    EventBatch,
+    LoopStats,
+    Reply,
+    Request,
+    Untyped,
+)
 from server.telemetry import RingReader, SharedRecord, TelemetryRing
 
 EVENT_HISTORY = 1000  # events the client keeps
@@ -24,15 +31,15 @@ class LoopClient:
 
     def __init__(self, cmd_q, reply_q, stats_name: str, ring_name: str, is_alive):
         self._cmd_q, self._reply_q = cmd_q, reply_q
-        self._stats = SharedRecord.attach(stats_name, STATS_FIELDS)
+        self._stats = SharedRecord.attach(stats_name, STATS_FIELDS, STATS_LAYOUT_HASH)
         self.ring = TelemetryRing.attach(ring_name)
         self._is_alive = is_alive
         self._ids = itertools.count(1)
         self._cond = threading.Condition()
-        self._replies: dict[int, dict] = {}
+        self._replies: dict[int, Reply] = {}
         self._waiting: set[int] = set()
-        self.events: list[dict] = []  # unsolicited messages (e.g. an error report)
-        self._log: collections.deque = collections.deque(maxlen=EVENT_HISTORY)
+        self.events: list = []  # unsolicited messages (e.g. a LoopFailed report)
+        self._log: collections.deque[Event] = collections.deque(maxlen=EVENT_HISTORY)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._dispatch, name="loop-replies", daemon=True)
         self._thread.start()
@@ -46,28 +53,28 @@ class LoopClient:
             except (EOFError, OSError, ValueError):
                 return
             with self._cond:
-                rid = msg.get("id")
-                if rid in self._waiting:
-                    self._replies[rid] = msg
+                if isinstance(msg, Reply) and msg.id in self._waiting:
+                    self._replies[msg.id] = msg
                     self._cond.notify_all()
-                elif rid is None and msg.get("event") == "log":
-                    self._log.extend(msg.get("entries", ()))
+                elif isinstance(msg, EventBatch):
+                    self._log.extend(msg.events)
                     self._cond.notify_all()
-                elif rid is None:
+                elif not isinstance(msg, Reply) or msg.id is None:
                     self.events.append(msg)
                 # else: the caller timed out; drop the late reply
 
-    def command(self, name: str, timeout: float = 5.0, **kwargs) -> dict:
-        """Send one command and wait for its reply: {"ok", "k", "result" | "error", "id"}.
-        Raises TimeoutError without a reply in ``timeout`` s, RuntimeError if the loop
-        process is not running."""
+    def request(self, command: Command, timeout: float = 5.0) -> Reply:
+        """Send one command (:mod:`server.protocol`) and wait for its reply. Raises
+        TimeoutError without a reply in ``timeout`` s, RuntimeError if the loop process is
+        not running."""
+        name = command.command if isinstance(command, Untyped) else command.name
         if not self._is_alive():
             raise RuntimeError("the loop process is not running")
         rid = next(self._ids)
         with self._cond:
             self._waiting.add(rid)
         try:
-            self._cmd_q.put({"id": rid, "name": name, "kwargs": kwargs})
+            self._cmd_q.put(Request(rid, command))
             deadline = time.monotonic() + timeout
             with self._cond:
                 while rid not in self._replies:
@@ -84,36 +91,28 @@ class LoopClient:
                 self._waiting.discard(rid)
                 self._replies.pop(rid, None)
 
-    def events_since(self, seq: int) -> tuple[list[dict], int]:
-        """Events the loop logged with ``seq`` >= the given one (each ``{"seq", "k", "type",
-        ...}``; the newest :data:`EVENT_HISTORY` are kept) and the next seq to ask for."""
+    def command(self, name: str, timeout: float = 5.0, **kwargs) -> dict:
+        """Compatibility form of :meth:`request`: a command by name (decoded, and rejected if
+        bad, in the loop) and its reply as a dict (:meth:`server.protocol.Reply.as_dict`)."""
+        return self.request(Untyped(name, kwargs), timeout).as_dict()
+
+    def events_since(self, seq: int) -> tuple[list[Event], int]:
+        """Events the loop logged with ``seq`` >= the given one (the newest
+        :data:`EVENT_HISTORY` are kept) and the next seq to ask for."""
         with self._cond:
-            out = [e for e in self._log if e["seq"] >= seq]
-            nxt = self._log[-1]["seq"] + 1 if self._log else seq
+            out = [e for e in self._log if e.seq >= seq]
+            nxt = self._log[-1].seq + 1 if self._log else seq
         return out, max(nxt, seq)
 
+    def read_stats(self) -> LoopStats:
+        """A consistent snapshot of the loop statistics, normalised
+        (:meth:`server.protocol.LoopStats.from_record`; ``heartbeat_age_s`` against this
+        process's monotonic clock)."""
+        return LoopStats.from_record(self._stats.snapshot(), time.monotonic())
+
     def stats(self) -> dict:
-        """A consistent snapshot of the loop statistics (see :data:`STATS_FIELDS`; ``state``
-        as a name, counters as ints, ``heartbeat_age_s`` against this process's monotonic
-        clock)."""
-        raw = self._stats.snapshot()
-        out: dict[str, Any] = {}
-        for k, v in raw.items():
-            if k == "state":
-                out[k] = LOOP_STATES[int(v)] if math.isfinite(v) else "starting"
-            elif k in INT_STATS:
-                out[k] = int(v) if math.isfinite(v) else 0
-            elif k in BOOL_STATS:
-                out[k] = bool(v) if math.isfinite(v) else False
-            else:
-                out[k] = v
-        hb = raw["heartbeat"]
-        out["heartbeat_age_s"] = time.monotonic() - hb if math.isfinite(hb) else math.inf
-        if math.isfinite(raw["controller_mode_code"]):
-            out["controller_mode"] = CONTROLLER_MODES[int(raw["controller_mode_code"])]
-        code = raw.get("scheduling_code", math.nan)
-        out["scheduling"] = SCHEDULING[int(code)] if math.isfinite(code) else "normal"
-        return out
+        """:meth:`read_stats` as a dict."""
+        return self.read_stats().as_dict()
 
     def reader(self, start: str | int = "now", max_lag_s: float = 1.0) -> RingReader:
         """A telemetry reader with its own cursor (see :class:`server.telemetry.RingReader`)."""

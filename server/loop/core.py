@@ -24,13 +24,42 @@ import dataclasses
 import itertools
 import math
 import traceback
-from typing import Any
 
 import numpy as np
 
 from estimator_core.controller import CONTROLLER_MODES, FLAG_NONFINITE, FLAG_SATURATED
 from estimator_core.params import HOME_POSE, ParameterError
 from estimator_core.trajectories import HoldTrajectory
+from server.protocol import (
+    QUERIES,
+    STOP_DURATION_S,
+    ClearFault,
+    Command,
+    ControllerState,
+    ControllerStatus,
+    EstimatorReset,
+    EstimatorStatus,
+    EstimatorTuning,
+    Event,
+    FaultCleared,
+    Gains,
+    GetGains,
+    GetState,
+    LoopState,
+    MotionSummary,
+    PartSummary,
+    Reply,
+    ResetEstimator,
+    SetController,
+    SetEstimator,
+    SetGains,
+    StartTrajectory,
+    Stop,
+    Stopping,
+    TrajectoryStarted,
+    Untyped,
+    command_from,
+)
 from server.telemetry import (
     CHANNEL_INDEX,
     LOOP_MODES,
@@ -48,10 +77,7 @@ class CommandError(ValueError):
     """A command that cannot be applied in the loop's current state."""
 
 
-GAIN_NAMES = ("P", "D", "K", "velocity_error_hz", "acceleration_hz", "gauge_hz",
-              "return_frequency_hz")
 _HIGHPASS_GAINS = {"velocity_error_hz", "acceleration_hz", "gauge_hz"}
-STOP_DURATION_S = 0.4  # default smooth-stop time (one period of the 2.5 Hz mode)
 ESTIMATOR_BOUNDS: dict[str, tuple[float, float, str]] = {
     "sigma_m": (1e-3, 1e3, "m/s^2"),
     "q_position": (1e-16, 1.0, "(kg^1/2 m)^2/s"),
@@ -85,7 +111,7 @@ class LoopCore:
         self.commanded_pose = (float(ee_start[0]), float(ee_start[1]))
         self.loop.start(HoldTrajectory(self.commanded_pose))
         self.current: dict | None = None  # the running part: plan, summary, start_k, end_k
-        self.queue: collections.deque = collections.deque()  # (plan, summary) parts
+        self.queue: collections.deque = collections.deque()  # (plan, PartSummary) parts
         self._rows = np.zeros((batch, len(TELEMETRY_CHANNELS)))
         self._last_s_meas = np.asarray(self.loop.initial_measurement.s, dtype=float).copy()
         self.fault = False
@@ -97,23 +123,23 @@ class LoopCore:
         self.commands_applied = 0
         self.commands_rejected = 0
         self.event_seq = 0
-        self.pending_events: list[dict] = []
+        self.pending_events: list[Event] = []
         self._motion_ids = itertools.count(1)
         self._handlers = {
-            "get_state": self._get_state,
-            "get_gains": self._get_gains,
-            "set_gains": self._set_gains,
-            "set_controller": self._set_controller,
-            "start_trajectory": self._start_trajectory,
-            "stop": self._stop,
-            "set_estimator": self._set_estimator,
-            "reset_estimator": self._reset_estimator,
-            "clear_fault": self._clear_fault,
+            GetState: self._get_state,
+            GetGains: self._get_gains,
+            SetGains: self._set_gains,
+            SetController: self._set_controller,
+            StartTrajectory: self._start_trajectory,
+            Stop: self._stop,
+            SetEstimator: self._set_estimator,
+            ResetEstimator: self._reset_estimator,
+            ClearFault: self._clear_fault,
         }
 
     @property
     def commands(self) -> tuple[str, ...]:
-        return tuple(self._handlers)
+        return tuple(c.name for c in self._handlers)
 
     @property
     def trajectory_active(self) -> bool:
@@ -128,22 +154,22 @@ class LoopCore:
     def tail_pose(self) -> tuple[float, float]:
         """Where the rig rests once the running and queued motions are over."""
         if self.queue:
-            return self.queue[-1][1]["end"]
+            return self.queue[-1][1].end
         if self.current is not None:
-            return self.current["summary"]["end"]
+            return self.current["summary"].end
         return self.commanded_pose
 
     @property
     def mode(self) -> str:
         return "fault" if self.fault else ("running" if self.trajectory_active else "idle")
 
-    def _event(self, kind: str, **info) -> dict:
+    def _event(self, kind: str, **info) -> Event:
         self.event_seq += 1
-        ev = {"seq": self.event_seq, "k": self.k, "type": kind, **info}
+        ev = Event.create(self.event_seq, self.k, kind, **info)
         self.pending_events.append(ev)
         return ev
 
-    def take_events(self) -> list[dict]:
+    def take_events(self) -> list[Event]:
         ev, self.pending_events = self.pending_events, []
         return ev
 
@@ -152,10 +178,10 @@ class LoopCore:
         plan, summary = self.queue.popleft()
         self.loop.commit(plan)
         n = plan.n_samples
+        summary = dataclasses.replace(summary, start_k=self.k, end_k=self.k + n)
         self.current = {"plan": plan, "summary": summary, "start_k": self.k,
                         "end_k": self.k + n}
-        summary["start_k"], summary["end_k"] = self.k, self.k + n
-        self._event("trajectory_started", trajectory=_public(summary))
+        self._event("trajectory_started", trajectory=summary)
 
     def step(self, n: int) -> None:
         """Run n samples (committing queued parts at their exact start sample), account the
@@ -165,8 +191,8 @@ class LoopCore:
             if self.current is not None and self.k >= self.current["end_k"]:
                 done = self.current["summary"]
                 self.current = None
-                self.commanded_pose = tuple(done["end"])
-                self._event("trajectory_finished", trajectory=_public(done))
+                self.commanded_pose = tuple(done.end)
+                self._event("trajectory_finished", trajectory=done)
             if self.current is None and self.queue:
                 self._commit_next()
             m = left if self.current is None else max(1, min(left,
@@ -176,8 +202,8 @@ class LoopCore:
         if self.current is not None and self.k >= self.current["end_k"] and not self.queue:
             done = self.current["summary"]
             self.current = None
-            self.commanded_pose = tuple(done["end"])
-            self._event("trajectory_finished", trajectory=_public(done))
+            self.commanded_pose = tuple(done.end)
+            self._event("trajectory_finished", trajectory=done)
 
     def _advance(self, n: int) -> None:
         try:
@@ -249,57 +275,49 @@ class LoopCore:
         return r
 
     # -- commands ----------------------------------------------------------------------------
-    def command(self, name: str, kwargs: dict | None = None) -> dict[str, Any]:
-        """Apply one command now (between samples); never raises. Reply: ``ok``, ``k`` (the
-        first sample with the command in effect), ``result``; or ``error`` with ``kind``
-        ("invalid": bad arguments, "conflict": not possible in this state, "internal")."""
-        handler = self._handlers.get(name) if isinstance(name, str) else None
-        if handler is None:
-            self.commands_rejected += 1
-            return {"ok": False, "k": None, "kind": "invalid",
-                    "error": f"unknown command {name!r}; known: {', '.join(self._handlers)}"}
-        if kwargs is None:
-            kwargs = {}
-        if not isinstance(kwargs, dict):
-            self.commands_rejected += 1
-            return {"ok": False, "k": None, "kind": "invalid",
-                    "error": "command arguments must be a dict"}
+    def command(self, cmd: Command) -> Reply:
+        """Apply one command (:mod:`server.protocol`) now (between samples); never raises.
+        Reply: ``ok``, ``k`` (the first sample with the command in effect), ``result``; or
+        ``error`` with ``kind`` ("invalid": bad arguments, "conflict": not possible in this
+        state, "internal"). An :class:`~server.protocol.Untyped` command is decoded first."""
         try:
-            result = handler(**kwargs)
+            if isinstance(cmd, Untyped):
+                cmd = command_from(cmd.command, cmd.kwargs)
+            handler = self._handlers.get(type(cmd))
+            if handler is None:
+                raise ValueError(f"unknown command {cmd!r}; known: {', '.join(self.commands)}")
+            result = handler(cmd)
         except CommandError as exc:
             self.commands_rejected += 1
-            return {"ok": False, "k": None, "kind": "conflict", "error": str(exc)}
+            return Reply.rejected("conflict", str(exc))
         except (ParameterError, ValueError, TypeError) as exc:
             self.commands_rejected += 1
-            return {"ok": False, "k": None, "kind": "invalid", "error": str(exc)}
+            return Reply.rejected("invalid", str(exc))
         except Exception as exc:  # a bug in a handler: report, do not die
             self.commands_rejected += 1
-            return {"ok": False, "k": None, "kind": "internal",
-                    "error": f"unexpected {type(exc).__name__}: {exc}"}
-        if name not in ("get_state", "get_gains"):
+            return Reply.rejected("internal", f"unexpected {type(exc).__name__}: {exc}")
+        if not isinstance(cmd, QUERIES):
             self.commands_applied += 1
-            self._event("command", name=name, args=_brief(kwargs))
-        return {"ok": True, "k": self.k, "result": result}
+            self._event("command", name=cmd.name, args=_brief(cmd.arguments()))
+        return Reply(ok=True, k=self.k, result=result)
 
     # gains and controller
-    def _gains(self) -> dict:
+    def _gains(self) -> Gains:
         p = self.loop.params
         hp = p.highpass
-        return {"P": p.P, "D": p.D, "K": p.K, "velocity_error_hz": hp.velocity_error_hz,
-                "acceleration_hz": hp.acceleration_hz, "gauge_hz": hp.gauge_hz,
-                "return_frequency_hz": p.return_frequency_hz,
-                "allow_unstable": bool(p.allow_unstable), "warning": p.warning}
+        return Gains(P=p.P, D=p.D, K=p.K, velocity_error_hz=hp.velocity_error_hz,
+                     acceleration_hz=hp.acceleration_hz, gauge_hz=hp.gauge_hz,
+                     return_frequency_hz=p.return_frequency_hz,
+                     allow_unstable=bool(p.allow_unstable), warning=p.warning)
 
-    def _get_gains(self) -> dict:
+    def _get_gains(self, cmd: GetGains) -> Gains:
         return self._gains()
 
-    def _set_gains(self, allow_unstable: bool | None = None, **changes) -> dict:
+    def _set_gains(self, cmd: SetGains) -> Gains:
         """Any subset of GAIN_NAMES. P, D outside the validated box need ``allow_unstable``
         (it stays in effect for later changes of the other gains while P, D are unchanged);
         accepting them is an event and a warning in the state."""
-        unknown = set(changes) - set(GAIN_NAMES)
-        if unknown:
-            raise ValueError(f"unknown gain(s) {sorted(unknown)}; allowed: {list(GAIN_NAMES)}")
+        allow_unstable, changes = cmd.allow_unstable, cmd.changes()
         if allow_unstable is not None and not isinstance(allow_unstable, bool):
             raise ValueError(f"allow_unstable must be true or false, got {allow_unstable!r}")
         for name, v in changes.items():
@@ -320,7 +338,8 @@ class LoopCore:
             self._event("unstable_gains", P=params.P, D=params.D, message=params.warning)
         return self._gains()
 
-    def _set_controller(self, enabled: bool, mode: str | None = None) -> dict:
+    def _set_controller(self, cmd: SetController) -> ControllerState:
+        enabled, mode = cmd.enabled, cmd.mode
         if not isinstance(enabled, bool):
             raise TypeError(f"enabled must be true or false, got {enabled!r}")
         if mode is not None and mode not in CONTROLLER_MODES:
@@ -332,12 +351,13 @@ class LoopCore:
             raise CommandError("a fault is latched; clear it (clear_fault) before switching "
                                "the controller on")
         self.loop.set_controller(enabled, mode)  # validates before it changes anything
-        return {"enabled": self.loop.enabled, "mode": self.loop.mode}
+        return ControllerState(enabled=self.loop.enabled, mode=self.loop.mode)
 
     # motions
-    def _start_trajectory(self, plan, queue: bool = False) -> dict:
+    def _start_trajectory(self, cmd: StartTrajectory) -> TrajectoryStarted:
         from server.planning import POSE_TOLERANCE_M, PlannedMotion
 
+        plan, queue = cmd.plan, cmd.queue
         if not isinstance(plan, PlannedMotion):
             raise TypeError(f"plan must be a PlannedMotion (server.planning), got "
                             f"{type(plan).__name__}")
@@ -355,24 +375,20 @@ class LoopCore:
             raise CommandError(f"the motion was planned from {plan.start}, but the rig will be "
                                f"at {tuple(tail)} ({gap * 1e3:.2f} mm away): it moved "
                                f"meanwhile; plan again")
-        motion_id = next(self._motion_ids)
-        summary = dict(plan.summary(), id=motion_id)
         k_start = self._queue_end_k()
+        summary = MotionSummary.of(plan, next(self._motion_ids), k_start)
         for i, part in enumerate(plan.parts):
-            ps = {"id": motion_id, "part": i, "parts": len(plan.parts),
-                  "type": "approach" if (plan.approach and i == 0) else plan.kind,
-                  "start": tuple(float(v) for v in part.commanded.start_point),
-                  "end": tuple(float(v) for v in part.commanded.end_point),
-                  "duration_s": part.duration, "shaper": part.shaper,
-                  "start_k": None, "end_k": None, "motion": summary}
-            self.queue.append((part, ps))
+            self.queue.append((part, PartSummary(
+                id=summary.id, part=i, parts=len(plan.parts),
+                type="approach" if (plan.approach and i == 0) else plan.kind,
+                start=_pose(part.commanded.start_point), end=_pose(part.commanded.end_point),
+                duration_s=part.duration, shaper=part.shaper, start_k=None, end_k=None,
+                motion=summary)))
         queued = self.current is not None
         if not queued:
             self._commit_next()
-        summary["start_k"] = k_start
-        summary["end_k"] = k_start + plan.n_samples
-        return {"trajectory": summary, "queued": queued, "start_k": k_start,
-                "end_k": summary["end_k"]}
+        return TrajectoryStarted(trajectory=summary, queued=queued, start_k=k_start,
+                                 end_k=summary.end_k)
 
     def _queue_end_k(self) -> int:
         end = self.trajectory_end_k
@@ -380,7 +396,8 @@ class LoopCore:
             end += part.n_samples
         return end
 
-    def _stop(self, duration: float = STOP_DURATION_S) -> dict:
+    def _stop(self, cmd: Stop) -> Stopping:
+        duration = STOP_DURATION_S if cmd.duration is None else cmd.duration
         if not isinstance(duration, (int, float)) or isinstance(duration, bool):
             raise TypeError(f"duration must be a number of seconds, got {duration!r}")
         from rig_emulator.closedloop import STOP_MAX_S, STOP_MIN_S
@@ -391,36 +408,32 @@ class LoopCore:
         dropped = len(self.queue)
         if self.current is None:
             self.queue.clear()
-            return {"stopping": False, "end_k": self.k, "dropped": dropped,
-                    "pose": list(self.commanded_pose)}
+            return Stopping(stopping=False, end_k=self.k, dropped=dropped,
+                            pose=tuple(self.commanded_pose))
         plan = self.loop.plan_stop(float(duration))  # validated path; raises before changes
         self.queue.clear()
         was = self.current["summary"]
-        end = tuple(float(v) for v in plan.commanded.end_point)
-        summary = {"id": was["id"], "part": was["part"], "parts": was["parts"], "type": "stop",
-                   "start": tuple(float(v) for v in plan.commanded.start_point), "end": end,
-                   "duration_s": plan.duration, "shaper": "none", "start_k": None,
-                   "end_k": None, "motion": was["motion"]}
-        self._event("stop", stopped=_public(was), dropped=dropped)
+        end = _pose(plan.commanded.end_point)
+        summary = PartSummary(id=was.id, part=was.part, parts=was.parts, type="stop",
+                              start=_pose(plan.commanded.start_point), end=end,
+                              duration_s=plan.duration, shaper="none", start_k=None,
+                              end_k=None, motion=was.motion)
+        self._event("stop", stopped=was, dropped=dropped)
         self.queue.append((plan, summary))
         self.current = None
         self._commit_next()
-        return {"stopping": True, "end_k": self.current["end_k"], "dropped": dropped,
-                "pose": list(end)}
+        return Stopping(stopping=True, end_k=self.current["end_k"], dropped=dropped, pose=end)
 
     # estimator
-    def _estimator_values(self) -> dict:
+    def _estimator_values(self) -> EstimatorTuning:
         p = self.loop.estimator.params
-        return {"sigma_m": p.actuator.sigma_m, "q_position": p.dae.q_position,
-                "q_velocity": p.dae.used_q_velocity if hasattr(p.dae, "used_q_velocity")
-                else p.dae.q_velocity, "q_offset": p.dae.q_offset,
-                "sigma_kappa": p.dae.sigma_kappa}
+        return EstimatorTuning(
+            sigma_m=p.actuator.sigma_m, q_position=p.dae.q_position,
+            q_velocity=p.dae.used_q_velocity if hasattr(p.dae, "used_q_velocity")
+            else p.dae.q_velocity, q_offset=p.dae.q_offset, sigma_kappa=p.dae.sigma_kappa)
 
-    def _set_estimator(self, **changes) -> dict:
-        unknown = set(changes) - set(ESTIMATOR_BOUNDS)
-        if unknown:
-            raise ValueError(f"unknown estimator setting(s) {sorted(unknown)}; allowed: "
-                             f"{list(ESTIMATOR_BOUNDS)}")
+    def _set_estimator(self, cmd: SetEstimator) -> EstimatorTuning:
+        changes = cmd.changes()
         for name, v in changes.items():
             lo, hi, unit = ESTIMATOR_BOUNDS[name]
             if (not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v)
@@ -436,39 +449,39 @@ class LoopCore:
         est.retune(params)
         return self._estimator_values()
 
-    def _reset_estimator(self) -> dict:
+    def _reset_estimator(self, cmd: ResetEstimator) -> EstimatorReset:
         self.loop.estimator.reset(self._last_s_meas.copy())
         self._event("estimator_reset")
-        return {"reset_k": self.k}
+        return EstimatorReset(reset_k=self.k)
 
-    def _clear_fault(self) -> dict:
+    def _clear_fault(self, cmd: ClearFault) -> FaultCleared:
         if self.halted:
             raise CommandError("the loop halted after an error; restart the server")
         was = self.fault
         self.fault = False
         if was:
             self._event("fault_cleared")
-        return {"cleared": was}
+        return FaultCleared(cleared=was)
 
-    def _get_state(self) -> dict:
+    def _get_state(self, cmd: GetState) -> LoopState:
         est = self.loop.estimator
         names = ("steps", "newton_nonconverged", "gauge_gated", "gauge_missing",
                  "encoder_missing", "cholesky_repairs")
-        return {"k": self.k, "t": self.k * self.T, "mode": self.mode,
-                "trajectory": None if self.current is None else _public(self.current["summary"]),
-                "queue": [_public(s) for _, s in self.queue],
-                "commanded_pose": list(self.commanded_pose), "tail_pose": list(self.tail_pose),
-                "controller": {"enabled": self.loop.enabled, "mode": self.loop.mode,
-                               "flags_latched": self.flags_latched,
-                               "allow_unstable": bool(self.loop.params.allow_unstable),
-                               "warning": self.loop.params.warning},
-                "gains": self._gains(),
-                "estimator": {"tuning": self._estimator_values(),
-                              "counters": {n: int(v) for n, v in zip(names, est.counts,
-                                                                     strict=True)}},
-                "fault": self.fault, "fault_samples": self.fault_samples,
-                "saturated_samples": self.saturated_samples, "halted": self.halted,
-                "error": self.error}
+        return LoopState(
+            k=self.k, t=self.k * self.T, mode=self.mode,
+            trajectory=None if self.current is None else self.current["summary"],
+            queue=tuple(s for _, s in self.queue),
+            commanded_pose=tuple(self.commanded_pose), tail_pose=tuple(self.tail_pose),
+            controller=ControllerStatus(enabled=self.loop.enabled, mode=self.loop.mode,
+                                        flags_latched=self.flags_latched,
+                                        allow_unstable=bool(self.loop.params.allow_unstable),
+                                        warning=self.loop.params.warning),
+            gains=self._gains(),
+            estimator=EstimatorStatus(
+                tuning=self._estimator_values(),
+                counters={n: int(v) for n, v in zip(names, est.counts, strict=True)}),
+            fault=self.fault, fault_samples=self.fault_samples,
+            saturated_samples=self.saturated_samples, halted=self.halted, error=self.error)
 
 
 def checked_start_mode(mode) -> str:
@@ -479,14 +492,8 @@ def checked_start_mode(mode) -> str:
     return mode
 
 
-def _public(summary: dict) -> dict:
-    """A part summary as JSON-able data (no nested motion's plan objects)."""
-    out = {k: (list(v) if isinstance(v, tuple) else v) for k, v in summary.items()
-           if k != "motion"}
-    if "motion" in summary:
-        m = summary["motion"]
-        out["motion"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in m.items()}
-    return out
+def _pose(point) -> tuple[float, float]:
+    return float(point[0]), float(point[1])
 
 
 def _brief(kwargs: dict) -> dict:

@@ -11,6 +11,7 @@ schedule slips to now and an overrun is counted (the lost wall time is ``slip_s`
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import math
 import multiprocessing as mp
@@ -27,7 +28,18 @@ import numpy as np
 from estimator_core.controller import CONTROLLER_MODES
 from estimator_core.params import HOME_POSE
 from server.loop.core import BATCH, LoopCore, checked_start_mode
-from server.loop.stats import LOOP_STATES, SCHEDULING, STATS_FIELDS
+from server.protocol import (
+    LOOP_STATES,
+    SCHEDULING,
+    STATS_FIELDS,
+    STATS_LAYOUT_HASH,
+    EventBatch,
+    LoopFailed,
+    Ready,
+    Reply,
+    Request,
+    Shutdown,
+)
 from server.telemetry import SharedRecord, TelemetryRing
 
 PERIOD_S = 0.010  # wall time per batch at speed 1
@@ -123,14 +135,15 @@ class _Pacer:
                 return False
             except (EOFError, OSError):
                 return True  # the parent's end is gone
-            rid = msg.get("id") if isinstance(msg, dict) else None
-            name = msg.get("name") if isinstance(msg, dict) else None
-            if name == "shutdown":
-                self.reply_q.put({"id": rid, "ok": True, "k": self.core.k, "result": None})
+            if not isinstance(msg, Request):
+                self.reply_q.put(Reply.rejected("invalid", f"not a server.protocol.Request: "
+                                                           f"{type(msg).__name__}"))
+                continue
+            if isinstance(msg.command, Shutdown):
+                self.reply_q.put(Reply(ok=True, k=self.core.k, id=msg.id))
                 return True
-            reply = self.core.command(name, msg.get("kwargs") if isinstance(msg, dict) else None)
-            reply["id"] = rid
-            self.reply_q.put(reply)
+            reply = self.core.command(msg.command)
+            self.reply_q.put(dataclasses.replace(reply, id=msg.id))
         return False
 
     def run(self) -> None:
@@ -153,7 +166,7 @@ class _Pacer:
             self.core.step(n)
             self.compute[i] = time.perf_counter() - c0
             if self.core.pending_events:
-                self.reply_q.put({"id": None, "event": "log", "entries": self.core.take_events()})
+                self.reply_q.put(EventBatch(tuple(self.core.take_events())))
             self.n_window += 1
             self.batches += 1
             t_next += period
@@ -196,7 +209,7 @@ def child_main(settings: LoopSettings, ring_name: str, stats_name: str, cmd_q,
                reply_q) -> None:
     """Entry point of the loop process."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the parent, which stops us
-    stats = SharedRecord.attach(stats_name, STATS_FIELDS)
+    stats = SharedRecord.attach(stats_name, STATS_FIELDS, STATS_LAYOUT_HASH)
     ring = TelemetryRing.attach(ring_name)
 
     def state(name: str) -> None:
@@ -221,14 +234,14 @@ def child_main(settings: LoopSettings, ring_name: str, stats_name: str, cmd_q,
         pacer.scheduling_code = SCHEDULING.index(raise_priority() if settings.realtime
                                                  else "normal")
         pacer.publish("running", time.monotonic())
-        reply_q.put({"id": None, "event": "ready", "pid": os.getpid(), "warmup_s": warmup,
-                     "sample_index": core.k, "commands": list(core.commands)})
+        reply_q.put(Ready(pid=os.getpid(), warmup_s=warmup, sample_index=core.k,
+                          commands=core.commands))
         pacer.run()
         pacer.publish("stopped", time.monotonic())
     except BaseException:
         stats.local[stats.index["state"]] = LOOP_STATES.index("error")
         stats.publish()
-        reply_q.put({"id": None, "event": "error", "error": traceback.format_exc()})
+        reply_q.put(LoopFailed(traceback.format_exc()))
     finally:
         reply_q.close()
         reply_q.join_thread()  # flush the replies before exiting

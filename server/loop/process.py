@@ -21,7 +21,7 @@ from estimator_core.params import HOME_POSE
 from server.loop.client import LoopClient
 from server.loop.core import BATCH
 from server.loop.pacing import MAX_CATCHUP, PERIOD_S, LoopSettings, child_main
-from server.loop.stats import STATS_FIELDS
+from server.protocol import STATS_FIELDS, STATS_LAYOUT_HASH, LoopFailed, Ready, Request, Shutdown
 from server.telemetry import SAMPLE_RATE_HZ, SharedRecord, TelemetryRing
 
 START_METHOD = "spawn"
@@ -55,7 +55,7 @@ class LoopProcess:
         self._ring: TelemetryRing | None = None
         self._stats: SharedRecord | None = None
         self._client: LoopClient | None = None
-        self.ready_info: dict | None = None
+        self.ready_info: Ready | None = None
 
     @property
     def client(self) -> LoopClient:
@@ -78,7 +78,7 @@ class LoopProcess:
         if self._proc is not None:
             raise RuntimeError("already started")
         self._ring = TelemetryRing.create(self.ring_capacity)
-        self._stats = SharedRecord.create(STATS_FIELDS)
+        self._stats = SharedRecord.create(STATS_FIELDS, STATS_LAYOUT_HASH)
         self._cmd_q = self._ctx.Queue()
         self._reply_q = self._ctx.Queue()
         self._proc = self._ctx.Process(
@@ -99,11 +99,11 @@ class LoopProcess:
                         raise TimeoutError(f"the loop process was not ready within "
                                            f"{timeout:g} s") from None
                     continue
-                if msg.get("event") == "ready":
+                if isinstance(msg, Ready):
                     self.ready_info = msg
                     break
-                if msg.get("event") == "error":
-                    raise RuntimeError(f"the loop process failed to start:\n{msg['error']}")
+                if isinstance(msg, LoopFailed):
+                    raise RuntimeError(f"the loop process failed to start:\n{msg.error}")
         except BaseException:
             self.stop(timeout=2.0)
             raise
@@ -119,7 +119,7 @@ class LoopProcess:
         proc = self._proc
         if proc is not None and proc.is_alive():
             try:
-                self._cmd_q.put({"id": None, "name": "shutdown", "kwargs": {}})
+                self._cmd_q.put(Request(None, Shutdown()))
             except (OSError, ValueError):
                 pass
             proc.join(timeout)
