@@ -372,21 +372,21 @@ def build_parser() -> argparse.ArgumentParser:
     _add_json(p)
     p.set_defaults(func=_cmd_bench, _parser=p)
 
-    p = sub.add_parser("figures", help="compute every figure the README states, pin them in "
-                                       "docs/figures.json and render the README's tables",
-                       description="Run every measurement the README states (groups: "
+    p = sub.add_parser("figures", help="compute every figure the README and docs/ state, pin "
+                                       "them in docs/figures.json and render their tables",
+                       description="Run every measurement the README and docs/ state (groups: "
                                    "model, fig3, openloop, estimator, filterpy, controller, "
                                    "stability, at-rest, bench; the whole set takes tens of "
                                    "minutes), write docs/figures.json stamped with a hash of "
-                                   "the numerical sources and render the README's marked "
-                                   "tables from it. --check recomputes and compares instead "
-                                   "(exit code 1 and a table of what moved beyond its "
-                                   "tolerance; timings are reported, not compared).")
+                                   "the numerical sources and render the marked tables of "
+                                   "README.md and docs/*.md from it. --check recomputes and "
+                                   "compares instead (exit code 1 and a table of what moved "
+                                   "beyond its tolerance; timings are reported, not compared).")
     p.add_argument("--check", action="store_true",
                    help="recompute and compare with docs/figures.json; writes nothing")
     p.add_argument("--render", action="store_true",
-                   help="only render the README's marked sections from docs/figures.json as it "
-                        "is (no computation)")
+                   help="only render the marked sections of README.md and docs/*.md from "
+                        "docs/figures.json as it is (no computation)")
     _add_value(p, "--only", type=_figure_groups, default=None, metavar="GROUP,...",
                help="only these groups (comma-separated); the others stay as they are in the "
                     "file")

@@ -1,7 +1,8 @@
-"""Rendering of the README's figures from docs/figures.json (``flexrig figures``).
+"""Rendering of the documents' figures from docs/figures.json (``flexrig figures``).
 
 Each renderer (:data:`RENDERERS`) is a pure function of the figures (``{name: {"value", ...}}``)
-that returns the text between ``<!-- figures:NAME -->`` and ``<!-- /figures -->`` in README.md;
+that returns the text between ``<!-- figures:NAME -->`` and ``<!-- /figures -->`` in a document
+(README.md and the pages ``docs/*.md``, :func:`documents`; a marker may sit in any of them);
 :func:`render_text` replaces only what lies between the markers. The layouts follow the tables
 and sentences the README had before they were generated.
 """
@@ -410,6 +411,48 @@ CONTROLLER_TEXT: dict[str, Callable[[dict], str]] = {
 }
 
 
+# the README's front-door table: a few figures of the pages, each with the page it comes from
+def render_headline_table(f: dict) -> str:
+    pd = "controller.paper+damping."
+    off_rms = _v(f, "controller.off.seed0.tracking_rms_mm")
+    off_ts = _v(f, "controller.off.seed0.settling_time_s")
+    pd_rms = _v(f, pd + "tracking_rms_mm_mean")
+    pd_ts = _v(f, pd + "settling_time_s_mean")
+    lo, hi = (_v(f, pd + f"tracking_rms_mm_{x}") for x in ("min", "max"))
+    ts_lo, ts_hi = (_v(f, pd + f"settling_time_s_{x}") for x in ("min", "max"))
+    gains = f"P {_v(f, pd + 'P'):g}, D {_v(f, pd + 'D'):g}, K {_v(f, pd + 'K'):g}"
+    loop = [v["value"] for k, v in f.items()
+            if k.startswith("bench.run") and k.endswith(".closed_loop_us_per_step")]
+    if not loop:
+        raise KeyError("bench.run*.closed_loop_us_per_step")
+    rt = (math.floor(250.0 / max(loop)), math.floor(250.0 / min(loop)))
+    factor = f"{rt[0]}" if rt[0] == rt[1] else f"{rt[0]}–{rt[1]}"
+    settle = (f"settling {sig(off_ts)} s → {sig(ts_lo)}–{sig(ts_hi)} s"
+              if off_ts is not None and pd_ts else "")
+    seeds = sorted({int(k.split(".seed")[1].split(".")[0]) for k in f if k.startswith(pd + "seed")})
+    est_seeds = ESTIMATOR_CASES["nominal"].seeds
+    rows = [
+        "| figure | value | details |",
+        "|---|---|---|",
+        f"| first bending mode of the rig, drives locked (`pinned`, n_e = 6) | "
+        f"{sig(_v(f, 'model.pinned6.f1_hz'), 5)} Hz, ζ₁ = {sig(_v(f, 'model.pinned6.zeta1'), 3)} "
+        "| [model](docs/model.md) |",
+        "| end-effector estimate, the paper's 1-mode estimator, default line, seeds "
+        f"{min(est_seeds)}–{max(est_seeds)} | "
+        f"{sig(_v(f, 'estimator.nominal.rms_mean_mm'))} mm rms, mean over the seeds (worst "
+        f"seed {sig(_v(f, 'estimator.nominal.rms_worst_mm'))}; rigid kinematics "
+        f"{sig(_v(f, 'estimator.nominal.rigid_rms_mean_mm'))}) | [estimator](docs/estimator.md) |",
+        f"| tracking error, default line, controller `off` → `paper+damping` ({gains}), "
+        f"seeds {seeds[0]}–{seeds[-1]} | {off_rms:.2f} → {lo:.2f}–{hi:.2f} mm rms "
+        f"(−{100 * (1 - pd_rms / off_rms):.0f} %){'; ' + settle if settle else ''} "
+        "| [controller](docs/controller.md) |",
+        f"| closed loop per 250 µs sample (emulator n_e = 6 + both filters + controller) | "
+        f"{_bench_range(f, 'closed_loop_us_per_step', 3)} µs ({factor}× real time) "
+        "| [architecture](docs/architecture.md#speed) |",
+    ]
+    return "\n".join(rows)
+
+
 @dataclass(frozen=True)
 class Renderer:
     render: Callable[[dict], str]
@@ -430,6 +473,8 @@ RENDERERS: dict[str, Renderer] = {
     **{name: Renderer(fn, ("controller",)) for name, fn in CONTROLLER_TEXT.items()},
     "without-gc": Renderer(_without_gc_text, ("stability",)),
     "at-rest-worst": Renderer(_at_rest_text, ("at-rest",)),
+    "headline-table": Renderer(render_headline_table, ("model", "estimator", "controller",
+                                                       "bench")),
 }
 MARKER = re.compile(r"(<!-- figures:([a-z0-9-]+) -->)(.*?)(<!-- /figures -->)", re.DOTALL)
 
@@ -464,8 +509,13 @@ def render_text(text: str, doc: dict) -> tuple[str, list[str], dict[str, str]]:
     return MARKER.sub(sub, text), rendered, skipped
 
 
-def render_readme(doc: dict, path: Path) -> tuple[list[str], dict[str, str]]:
-    """Render the marked sections of README.md from ``doc`` in place (only between markers;
+def documents(root: Path) -> list[Path]:
+    """The documents that carry figures markers: ``README.md`` and every ``docs/*.md``."""
+    return [root / "README.md", *sorted((root / "docs").glob("*.md"))]
+
+
+def render_file(doc: dict, path: Path) -> tuple[list[str], dict[str, str]]:
+    """Render the marked sections of one document from ``doc`` in place (only between markers;
     re-read just before writing so that a concurrent edit elsewhere in the file is kept)."""
     for _ in range(5):
         before = path.read_text(encoding="utf-8")
@@ -477,4 +527,17 @@ def render_readme(doc: dict, path: Path) -> tuple[list[str], dict[str, str]]:
             tmp.write_text(new, encoding="utf-8")
             tmp.replace(path)
             return rendered, skipped
-    raise RuntimeError("README.md kept changing while rendering; run again")
+    raise RuntimeError(f"{path.name} kept changing while rendering; run again")
+
+
+def render_documents(doc: dict, paths: list[Path]) -> tuple[list[str], dict[str, str]]:
+    """Render every document of ``paths`` (see :func:`render_file`). Returns the rendered
+    names (in document order) and the skipped ones (name -> why, the document named)."""
+    rendered: list[str] = []
+    skipped: dict[str, str] = {}
+    for path in paths:
+        r, s = render_file(doc, path)
+        rendered += r
+        skipped.update({name: f"{why}, in {path.name}" if len(paths) > 1 else why
+                        for name, why in s.items()})
+    return rendered, skipped

@@ -1,5 +1,5 @@
-"""``flexrig figures``: every figure the README states, computed, pinned in docs/figures.json
-and rendered into the README.
+"""``flexrig figures``: every figure the documents state, computed, pinned in docs/figures.json
+and rendered into the documents (README.md and docs/*.md).
 
 Three parts, kept apart:
 
@@ -8,7 +8,7 @@ Three parts, kept apart:
   (:func:`stamp_hash` of the numerical sources), the comparison of a recomputation with the
   file (:func:`compare`, :func:`compare_figures`, both under
   :func:`server.figure_groups.within`) and the command (:func:`run`, :func:`print_summary`);
-* rendering -- :mod:`server.figure_render` (README sections between markers).
+* rendering -- :mod:`server.figure_render` (the documents' sections between markers).
 
 ``docs/figures.json``: ``stamp`` (``source_hash`` and what it covers, when, on what), ``groups``
 (per group: the source hash it was computed with, when, wall time, figure count) and
@@ -40,7 +40,7 @@ from server.figure_groups import (  # noqa: F401  (re-exported for the tests and
     tolerance_text,
     within,
 )
-from server.figure_render import render_readme
+from server.figure_render import documents, render_documents
 
 ROOT = Path(__file__).resolve().parents[1]
 FIGURES_PATH = ROOT / "docs" / "figures.json"
@@ -50,6 +50,11 @@ README_PATH = ROOT / "README.md"
 # server/evaluation.py, the runs and the tolerances are defined in server/figure_groups.py
 # (rendering, server/figure_render.py, changes no number and is left out)
 STAMP_EXTRA = ("server/evaluation.py", "server/figure_groups.py")
+
+
+def document_paths() -> list[Path]:
+    """Every document with figures markers: README.md and docs/*.md (listed when rendering)."""
+    return documents(ROOT)
 
 # ----------------------------------------------------------------------------- the stamp
 
@@ -193,18 +198,19 @@ def moved_table(moved: list[Moved]) -> str:
 
 
 def run(names: tuple[str, ...] | None, check: bool, progress: Callable[[str], None] | None,
-        path: Path = FIGURES_PATH, readme: Path = README_PATH,
+        path: Path = FIGURES_PATH, docs: list[Path] | None = None,
         render_only: bool = False) -> tuple[int, dict]:
     """``flexrig figures``: (exit code, JSON summary). Without ``check``: compute, merge into
-    ``path``, stamp, render ``readme``. With ``check``: compute and compare, write nothing.
-    ``render_only``: render ``readme`` from ``path`` as it is."""
+    ``path``, stamp, render the documents ``docs`` (default :func:`document_paths`: README.md
+    and docs/*.md). With ``check``: compute and compare, write nothing. ``render_only``: render
+    the documents from ``path`` as it is."""
     names = tuple(GROUPS) if names is None else names
     stamp = stamp_hash()
     pinned = load(path) if path.exists() else None
     if (check or render_only) and pinned is None:
         return 2, {"error": f"{path} does not exist: run `flexrig figures` first"}
     if render_only:
-        rendered, skipped = render_readme(pinned, readme)
+        rendered, skipped = render_documents(pinned, document_paths() if docs is None else docs)
         return 0, {"file": str(path), "source_hash": stamp, "check": False, "groups": {},
                    "pinned_source_hash": pinned["stamp"]["source_hash"], "rendered": rendered,
                    "skipped": skipped, "groups_from_other_sources": []}
@@ -234,7 +240,7 @@ def run(names: tuple[str, ...] | None, check: bool, progress: Callable[[str], No
     write(doc, path)
     stale = [g for g, meta in doc["groups"].items()
              if meta["source_hash"] != stamp and g not in names]
-    rendered, skipped = render_readme(doc, readme)
+    rendered, skipped = render_documents(doc, document_paths() if docs is None else docs)
     summary.update({"written": True, "rendered": rendered, "skipped": skipped,
                     "groups_from_other_sources": stale})
     return 0, summary
@@ -263,7 +269,8 @@ def print_summary(code: int, s: dict, out=sys.stdout) -> None:
         return
     if s["groups"]:
         print(f"\nwrote {s['file']} (stamp {s['source_hash']})", file=out)
-    print(f"rendered in README.md: {', '.join(s['rendered']) or 'nothing'}", file=out)
+    print(f"rendered in README.md and docs/*.md: {', '.join(s['rendered']) or 'nothing'}",
+          file=out)
     for name, why in s["skipped"].items():
         print(f"  not rendered: {name} ({why})", file=out)
     if s["groups_from_other_sources"]:

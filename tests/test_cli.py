@@ -415,8 +415,8 @@ def test_real_time_factor_counts_the_whole_run_with_its_settling_hold(capsys):
     assert r["duration_s"] == pytest.approx(0.9, abs=1e-9)  # the trajectory: holds + motion
     assert r["simulated_s"] == pytest.approx(r["duration_s"] + 0.5, abs=1e-9)
     assert r["real_time_factor"] == pytest.approx(r["simulated_s"] / r["wall_s"], rel=1e-9)
-    readme = (REPO / "README.md").read_text()
-    assert "`real_time_factor` (`simulated_s / wall_s`" in readme  # the text says the same
+    doc = (REPO / "docs" / "cli.md").read_text()
+    assert "`real_time_factor` (`simulated_s / wall_s`" in doc  # the text says the same
 
 
 def test_plot_has_equal_axes_paths_and_the_fig_4b_curvature_panel(capsys, tmp_path,

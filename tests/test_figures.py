@@ -1,10 +1,10 @@
 """docs/figures.json, written by ``flexrig figures`` (issue 10, section 2).
 
 The suite fails when the file's stamp is stale (the numerical sources changed and the figures
-were not regenerated) and when the README's generated sections differ from the file; and it
-keeps a one-seed version of each group's check: the cheapest representative of the group,
-computed by the same function the group uses and compared with the pinned value under the
-pinned tolerance, by the same comparison as ``flexrig figures --check``
+were not regenerated) and when the generated sections of README.md and docs/*.md differ from
+the file; and it keeps a one-seed version of each group's check: the cheapest representative
+of the group, computed by the same function the group uses and compared with the pinned value
+under the pinned tolerance, by the same comparison as ``flexrig figures --check``
 (``server.figures.compare_figures``). The issues' bounds stay asserted in the other modules.
 """
 
@@ -59,15 +59,25 @@ def test_stamp_is_current(pinned):
         "the others.")
 
 
-def test_readme_is_rendered_from_the_figures(pinned):
-    text = F.README_PATH.read_text(encoding="utf-8")
-    names = [m.group(2) for m in MARKER.finditer(text)]
-    assert set(names) == set(RENDERERS), "README markers and renderers differ"
-    new, rendered, skipped = render_text(text, pinned)
-    assert not skipped, f"README sections not rendered: {skipped}"
-    assert new == text, ("README.md's generated sections differ from docs/figures.json: "
-                         "`flexrig figures --render` renders them (edit the renderers in "
-                         "server/figure_render.py, not the README, to change their layout)")
+def test_documents_are_rendered_from_the_figures(pinned):
+    """README.md and every docs/*.md equal their rendering; every renderer is used by a marker
+    in one of them (a marker name may sit in any document, but only once)."""
+    docs = F.document_paths()
+    assert F.README_PATH in docs and len(docs) > 1
+    names: list[str] = []
+    for path in docs:
+        text = path.read_text(encoding="utf-8")
+        names += [m.group(2) for m in MARKER.finditer(text)]
+        new, rendered, skipped = render_text(text, pinned)
+        assert not skipped, f"{path.name}: sections not rendered: {skipped}"
+        assert new == text, (f"{path.name}'s generated sections differ from docs/figures.json: "
+                             "`flexrig figures --render` renders them (edit the renderers in "
+                             "server/figure_render.py, not the document, to change their "
+                             "layout)")
+    assert set(names) == set(RENDERERS), ("the documents' markers and the renderers differ: "
+                                          f"unused {sorted(set(RENDERERS) - set(names))}, "
+                                          f"unknown {sorted(set(names) - set(RENDERERS))}")
+    assert len(names) == len(set(names)), "a figures marker appears more than once"
 
 
 def test_every_figure_is_documented(pinned):
@@ -112,7 +122,7 @@ def test_write_then_check_reports_what_moved(tmp_path, monkeypatch):
     monkeypatch.setitem(G.GROUPS, "fake", G.Group(fake, False, "stand-in"))
     path, readme = tmp_path / "figures.json", tmp_path / "README.md"
     readme.write_text("a\n<!-- figures:nonexistent -->\nkept\n<!-- /figures -->\nb\n")
-    code, s = F.run(("fake",), False, None, path=path, readme=readme)
+    code, s = F.run(("fake",), False, None, path=path, docs=[readme])
     assert code == 0 and path.exists()
     doc = F.load(path)
     assert doc["stamp"]["source_hash"] == F.stamp_hash()
@@ -120,10 +130,10 @@ def test_write_then_check_reports_what_moved(tmp_path, monkeypatch):
     assert "kept" in readme.read_text() and s["skipped"] == {"nonexistent": "no renderer of "
                                                                           "that name"}
     value.update(x=1.05, t=50.0)
-    code, s = F.run(("fake",), True, None, path=path, readme=readme)
+    code, s = F.run(("fake",), True, None, path=path, docs=[readme])
     assert code == 0 and s["ok"] and s["timings"][0]["now"] == 50.0
     value["x"] = 1.2
-    code, s = F.run(("fake",), True, None, path=path, readme=readme)
+    code, s = F.run(("fake",), True, None, path=path, docs=[readme])
     assert code == 1 and [m["figure"] for m in s["moved"]] == ["fake.x"]
     assert "fake.x" in s["text"] and "+20.0 %" in s["text"]
     assert F.load(path)["figures"]["fake.x"]["value"] == 1.0  # --check writes nothing
