@@ -1,6 +1,6 @@
 """Telemetry of the real-time loop in shared memory: a fixed-capacity ring of float64 rows (one
-per sample, :data:`TELEMETRY_CHANNELS`) and a small record of named values (the loop
-statistics), both lock-free for their single writer.
+per sample, :data:`TELEMETRY_CHANNELS`, from the channel table of :mod:`server.channels`) and
+a small record of named values (the loop statistics), both lock-free for their single writer.
 
 Layout of a ring segment (``multiprocessing.shared_memory``)::
 
@@ -50,27 +50,12 @@ from typing import NamedTuple
 import numpy as np
 
 from estimator_core.params import RigParameters
+from server.channels import LOOP_MODES, MAX_DRAWN_MODES, RING_COLUMNS  # noqa: F401 (re-exported)
 
 SAMPLE_RATE_HZ = 1.0 / RigParameters.T  # the rig's sample time T (0.25 ms): 4 kHz
 DEFAULT_RING_SECONDS = 30.0
-MAX_DRAWN_MODES = 10  # estimator_core.modes.MAX_MODES
-
-TELEMETRY_CHANNELS: tuple[str, ...] = (
-    "k", "t",
-    "ee_des_x", "ee_des_y", "ee_est_x", "ee_est_y", "ee_true_x", "ee_true_y",
-    "err_est", "err_true",
-    "kappa_meas_1", "kappa_meas_2", "kappa_meas_3",
-    "kappa_est_1", "kappa_est_2", "kappa_est_3",
-    "kappa_true_1", "kappa_true_2", "kappa_true_3",
-    "s1_meas", "s2_meas", "s1_est", "s2_est", "s1_corr", "s2_corr",
-    "controller_enabled", "controller_mode_code", "flags", "nis", "nees", "loop_mode_code",
-    # generalised coordinates for drawing the deformed link (NaN beyond the model's modes)
-    "s1_true", "s2_true", "alpha1_true", "alpha2_true",
-    *(f"qe_true_{i}" for i in range(1, MAX_DRAWN_MODES + 1)),
-    "alpha1_est", "alpha2_est",
-    *(f"qe_est_{i}" for i in range(1, MAX_DRAWN_MODES + 1)),
-)
-LOOP_MODES: tuple[str, ...] = ("idle", "running", "fault")  # loop_mode_code
+#: The ring's columns, in ring order: the ``ring`` rows of the channel table (server.channels).
+TELEMETRY_CHANNELS: tuple[str, ...] = RING_COLUMNS
 CHANNEL_INDEX: dict[str, int] = {name: i for i, name in enumerate(TELEMETRY_CHANNELS)}
 
 _MAGIC = 0x464C5852494754  # "FLXRIGT"

@@ -43,6 +43,7 @@ import numpy as np
 import orjson
 from starlette.websockets import WebSocket
 
+from server.channels import CHANNELS, INT_CHANNELS, PROTOCOL_VERSION, WS_GROUP_FIELDS, channel_table
 from server.protocol import Event
 from server.telemetry import LOOP_MODES, SAMPLE_RATE_HZ, TELEMETRY_CHANNELS
 
@@ -59,27 +60,17 @@ MAX_CLIENT_MESSAGE = 4096  # characters
 QUERY_PARAMETERS = ("fps", "channels", "ack", "token")
 CLIENT_MESSAGE_KEYS = ("subscribe", "ack")
 
-_SHAPE_FIELDS = tuple(c for c in TELEMETRY_CHANNELS
-                      if c in ("s1_true", "s2_true") or c.startswith(("alpha", "qe_")))
+_SHAPE_FIELDS = WS_GROUP_FIELDS["shape"]
 
-#: Subscribable channels -> the frame's ``data`` fields they carry (``t`` always comes along).
-WS_CHANNELS: dict[str, tuple[str, ...]] = {
-    "ee": ("ee_des_x", "ee_des_y", "ee_est_x", "ee_est_y", "ee_true_x", "ee_true_y"),
-    "error": ("err_est_true", "err_des_true"),
-    "kappa": tuple(f"kappa_{w}_{i}" for w in ("meas", "est", "true") for i in (1, 2, 3)),
-    "drives": ("s1_meas", "s2_meas", "s1_est", "s2_est"),
-    "corrections": ("s1_corr", "s2_corr"),
-    "controller": ("controller_enabled", "controller_mode_code", "flags"),
-    "consistency": ("nis", "nees"),
-    "loop": ("loop_mode_code",),
-    "shape": _SHAPE_FIELDS,
-}
+#: Subscribable channels -> the frame's ``data`` fields they carry (``t`` always comes along);
+#: the ``group`` column of the channel table (server.channels).
+WS_CHANNELS: dict[str, tuple[str, ...]] = dict(WS_GROUP_FIELDS)
 #: Channels a client gets without asking (``shape`` is for drawing the link: opt-in).
 DEFAULT_CHANNELS: tuple[str, ...] = tuple(c for c in WS_CHANNELS if c != "shape")
-#: Fields sent as integers (null only if the loop wrote NaN).
-INT_FIELDS = frozenset({"controller_enabled", "controller_mode_code", "flags", "loop_mode_code"})
+#: Fields sent as integers (null only if the loop wrote NaN): the table's int and code types.
+INT_FIELDS = INT_CHANNELS
 #: Ring column of a field whose name differs from it; ``err_est_true`` is computed.
-_SOURCE = {"err_des_true": "err_true"}
+_SOURCE = {c.name: c.source for c in CHANNELS if not c.ring and not c.derived}
 #: The per-frame ``stats`` object (fields of LoopClient.read_stats(), normalised there).
 FRAME_STATS = ("state", "sample_index", "rtf_last", "rtf_min", "overruns", "lateness_p99_ms",
                "compute_us_per_sample", "heartbeat_age_s")
@@ -456,7 +447,8 @@ class TelemetryHub:
                 "sample_rate_hz": self.sample_rate_hz, "step": self.step,
                 "rate_hz": self.sample_rate_hz / self.step, "max_lag_s": self.max_lag_s,
                 "max_unacked": self.max_unacked, "controller_modes": _controller_modes(),
-                "loop_modes": list(LOOP_MODES)}
+                "loop_modes": list(LOOP_MODES), "protocol": PROTOCOL_VERSION,
+                "channel_table": channel_table(_controller_modes())}
 
     def _loop_stats(self, now: float) -> dict[str, Any]:
         t, cached = self._stats_cache

@@ -44,7 +44,8 @@ FRAME_KEYS = {"type", "seq", "k0", "k1", "gap", "n", "step", "data", "events", "
 HELLO_KEYS = {"type", "client_id", "fps", "ack", "subscribed", "fields", "schema", "path",
               "fps_default", "fps_min", "fps_max", "channels", "default_channels",
               "sample_rate_hz", "step", "rate_hz", "max_lag_s", "max_unacked",
-              "controller_modes", "loop_modes", "recent_events"}
+              "controller_modes", "loop_modes", "protocol", "channel_table",
+              "recent_events"}
 GAP_KEYS = {"type", "skipped_samples", "skipped_frames", "from_k", "to_k", "gaps",
             "total_skipped_samples", "events"}
 
@@ -455,3 +456,26 @@ def test_hub_statistics_and_stop(loop):
         assert s.hub.stats()["clients"] == 0 and not s.hub.running
     finally:
         s.close()
+
+
+def test_channel_table_is_the_one_source_of_the_channel_lists():
+    from server import channels as chmod
+    from server.telemetry import CHANNEL_INDEX, TELEMETRY_CHANNELS
+    from server.ws import INT_FIELDS
+
+    assert TELEMETRY_CHANNELS == tuple(c.name for c in chmod.CHANNELS if c.ring)
+    assert list(CHANNEL_INDEX) == list(TELEMETRY_CHANNELS)
+    assert list(WS_CHANNELS) == list(chmod.WS_GROUPS)
+    for group, fields in WS_CHANNELS.items():
+        assert set(fields) == {c.name for c in chmod.CHANNELS if c.group == group}
+    assert INT_FIELDS == {c.name for c in chmod.CHANNELS if c.group and c.kind != "float"}
+    table = chmod.channel_table(["off", "paper"])
+    rows = {r["name"]: r for r in table}
+    sent = {f for fs in WS_CHANNELS.values() for f in fs} | {"t"}
+    assert set(rows) == sent
+    for r in table:  # a WebSocket field is a ring column or says where it comes from
+        assert r["ring"] or r["source"], r
+        assert r["type"] in chmod.KINDS and (r["codes"] is not None) == (r["type"] == "code")
+    assert rows["err_est_true"]["derived"] and rows["err_des_true"]["source"] == "err_true"
+    assert rows["controller_mode_code"]["codes"] == ["off", "paper"]
+    assert rows["err_est"]["display"] == {"unit": "mm", "scale": 1000.0, "digits": 3}

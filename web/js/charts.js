@@ -27,23 +27,28 @@ const NIS_FLOOR = 1e-6;
 export const BREAK_PERIODS = 2.5; // a time step longer than this many sample periods is a hole
 const SIGNALLED_BREAK_PERIODS = 1.5; // ... after a gap notice / a frame with gap > 0
 const XY_POINTS = 2048; // points per x-y path
-const XY_CHANNELS = ["ee_des_x", "ee_des_y", "ee_est_x", "ee_est_y", "ee_true_x", "ee_true_y"]; // log axis: NIS values at or below it are drawn at it
 
-// Channels the charts use: the WebSocket's field names (server/ws.py WS_CHANNELS) plus three
-// derived here: err_est = |est - des| (estimated tracking error), err_true = err_des_true
-// (|true - des|), nis_fmean = the per-frame mean NIS.
-const PLOTTED = [
-  "ee_des_x", "ee_des_y", "ee_est_x", "ee_est_y", "ee_true_x", "ee_true_y",
-  "err_est", "err_true", "err_est_true",
-  "kappa_meas_1", "kappa_meas_2", "kappa_meas_3",
-  "kappa_est_1", "kappa_est_2", "kappa_est_3",
-  "kappa_true_1", "kappa_true_2", "kappa_true_3",
-  "s1_meas", "s2_meas", "s1_est", "s2_est", "s1_corr", "s2_corr",
-  "controller_enabled", "controller_mode_code", "loop_mode_code", "nis", "nis_fmean",
-];
-export const STORED_CHANNELS = ["t", ...PLOTTED];
-// channels decimated by first/last value rather than min/max (codes)
-const STATE_CHANNELS = new Set(["controller_enabled", "controller_mode_code", "loop_mode_code"]);
+// Which channels the charts draw, their legend labels, units, display scaling and types come
+// from the channel table of the WebSocket hello (server/channels.py, docs/telemetry.md), never
+// from a list here; what stays here is the look (colours, dashes) by series role and the layout.
+// One series is the dashboard's own: nis_fmean, the per-frame mean NIS.
+const NIS_FMEAN = "nis_fmean";
+
+/**
+ * The channel sets of a hello's channel table: `stored` (what the sample ring keeps: t, the
+ * charted channels, the int/code channels), `state` (decimated by first/last value: ints and
+ * codes), `charts` (chart -> its rows in legend order) and `byName`.
+ */
+export function chartChannels(table) {
+  const rows = Array.isArray(table) ? table.filter((r) => r && typeof r.name === "string") : [];
+  const byName = Object.fromEntries(rows.map((r) => [r.name, r]));
+  const charts = Object.create(null);
+  for (const r of rows) if (r.chart) (charts[r.chart] ||= []).push(r);
+  const isState = (r) => r.type === "int" || r.type === "code";
+  const stored = ["t", ...new Set([...rows.filter((r) => r.chart || isState(r)).map((r) => r.name).filter((n) => n !== "t"), NIS_FMEAN])];
+  const state = new Set(rows.filter(isState).map((r) => r.name));
+  return { stored, state, charts, byName };
+}
 
 const C = {
   des: "#6b7280", est: "#2563eb", tru: "#ea580c",
@@ -94,57 +99,78 @@ function axis(opts = {}) {
 
 // ------------------------------------------------------------------------------- chart specs
 
-/** Time-chart definitions: series read draw buffers by channel name. */
-function timeSpecs() {
+/** Value formatter of a table row: SI value x display.scale with display.digits decimals. */
+function rowFmt(r) {
+  const d = r.display || {};
+  return fmt(Number.isInteger(d.digits) ? d.digits : 4, typeof d.scale === "number" ? d.scale : 1);
+}
+
+/** Axis label of the rows' display unit ("mm", "1/m", ...), behind a name. */
+function unitOf(rows, fallback = "") {
+  const r = rows.find((x) => x.display);
+  return r ? r.display.unit : fallback;
+}
+
+function scaleOf(rows) {
+  const r = rows.find((x) => x.display);
+  return r && typeof r.display.scale === "number" ? r.display.scale : 1;
+}
+
+/** Time-chart definitions from the channel table (chartChannels): series read draw buffers by channel name. */
+function timeSpecs(sets) {
   // width 1 everywhere: hairlines are several times cheaper to rasterise than wider strokes
   // (software canvas), which is what keeps 5 charts at the display rate
-  const line = (label, ch, stroke, extra = {}) => ({ label, ch, stroke, width: 1, ...extra });
-  const gauges = [];
-  for (let g = 1; g <= 3; g++) {
-    const col = C[`g${g}`];
-    gauges.push(line(`meas ${g}`, `kappa_meas_${g}`, col + "55"));
-    gauges.push(line(`est ${g}`, `kappa_est_${g}`, col));
-    gauges.push(line(`true ${g}`, `kappa_true_${g}`, col, { dash: [4, 3] }));
-  }
+  const line = (r, stroke, extra = {}) => ({ label: r.label, ch: r.name, stroke, width: 1, value: rowFmt(r), ...extra });
+  const rows = (chart) => sets.charts[chart] || [];
+  // the look of a series by its role (and gauge / drive number)
+  const errLook = { est: [C.est], true: [C.tru], est_error: ["#6b7280", { dash: [3, 3] }] };
+  const gaugeLook = (r) => {
+    const col = C[`g${r.index}`] || C.g1;
+    return r.role === "meas" ? [col + "55"] : r.role === "true" ? [col, { dash: [4, 3] }] : [col];
+  };
+  const driveLook = (r) => {
+    const col = C[`s${r.index}`] || C.s1;
+    if (r.role === "est") return [col, { dash: [4, 3], show: false }];
+    if (r.role === "corr") return [col, { scale: "corr", dash: [2, 2] }];
+    return [col];
+  };
+  const look = (r, f) => {
+    const [stroke, extra] = f(r);
+    return line(r, stroke, extra);
+  };
+  const err = rows("error"), drv = rows("drives");
+  const pos = drv.filter((r) => r.role !== "corr"), corr = drv.filter((r) => r.role === "corr");
+  const nis = rows("nis");
+  const errScale = scaleOf(err), corrScale = scaleOf(corr);
   return [
     {
       id: "chart-error",
-      series: [
-        line("|est − des|", "err_est", C.est, { value: fmt(3, 1000) }),
-        line("|true − des|", "err_true", C.tru, { value: fmt(3, 1000) }),
-        line("|est − true| (estimation error)", "err_est_true", "#6b7280", { value: fmt(3, 1000), dash: [3, 3] }),
-      ],
+      series: err.map((r) => look(r, (x) => errLook[x.role] || [C.des])),
       scales: { y: { range: yRange(1e-4, { zero: true }) } },
-      axes: [axis({ label: "mm", labelSize: 12, values: ticks(1000, 3) })],
+      axes: [axis({ label: unitOf(err), labelSize: 12, values: ticks(errScale, 3) })],
       shadeController: true,
     },
     {
       id: "chart-curvature",
-      series: gauges.map((s) => ({ ...s, value: fmt(4) })),
+      series: rows("curvature").map((r) => look(r, gaugeLook)),
       scales: { y: { range: yRange(1e-3) } },
-      axes: [axis({ label: "κ  1/m", labelSize: 12, values: ticks(1, 4) })],
+      axes: [axis({ label: `κ  ${unitOf(rows("curvature"))}`, labelSize: 12, values: ticks(scaleOf(rows("curvature")), 4) })],
     },
     {
       id: "chart-drives",
-      series: [
-        line("s1 meas", "s1_meas", C.s1, { value: fmt(4) }),
-        line("s2 meas", "s2_meas", C.s2, { value: fmt(4) }),
-        line("s1 est", "s1_est", C.s1, { value: fmt(4), dash: [4, 3], show: false }),
-        line("s2 est", "s2_est", C.s2, { value: fmt(4), dash: [4, 3], show: false }),
-        line("s1 corr", "s1_corr", C.s1, { value: fmt(3, 1000), scale: "corr", dash: [2, 2] }),
-        line("s2 corr", "s2_corr", C.s2, { value: fmt(3, 1000), scale: "corr", dash: [2, 2] }),
-      ],
+      series: drv.map((r) => look(r, driveLook)),
       scales: { y: { range: yRange(1e-3) }, corr: { range: yRange(2e-5) } },
       axes: [
-        axis({ label: "position  m", labelSize: 12, values: ticks(1, 3) }),
-        axis({ scale: "corr", side: 1, grid: { show: false }, label: "correction  mm", labelSize: 12, values: ticks(1000, 3) }),
+        axis({ label: `position  ${unitOf(pos)}`, labelSize: 12, values: ticks(scaleOf(pos), 3) }),
+        axis({ scale: "corr", side: 1, grid: { show: false }, label: `correction  ${unitOf(corr)}`, labelSize: 12, values: ticks(corrScale, 3) }),
       ],
     },
     {
       id: "chart-nis",
       series: [
-        line("NIS", "nis", "rgba(37,99,235,0.3)", { value: fmt(4) }),
-        line("NIS frame mean", "nis_fmean", "#1e3a8a", { value: fmt(4) }),
+        ...nis.map((r) => line(r, "rgba(37,99,235,0.3)")),
+        // the dashboard's own series: the mean of each frame's finite NIS values
+        { label: `${nis.length ? nis[0].label : "NIS"} frame mean`, ch: NIS_FMEAN, stroke: "#1e3a8a", width: 1, value: fmt(4) },
       ],
       scales: {
         y: {
@@ -161,7 +187,7 @@ function timeSpecs() {
           },
         },
       },
-      axes: [axis({ label: "NIS", labelSize: 12, values: (u, s) => s.map((v) => (v == null ? "" : logTick(v))) })],
+      axes: [axis({ label: nis.length ? nis[0].label : "NIS", labelSize: 12, values: (u, s) => s.map((v) => (v == null ? "" : logTick(v))) })],
       nisBounds: true,
     },
   ];
@@ -198,8 +224,9 @@ export class Dashboard {
     this.tp = NaN; // the smooth display clock (sim time at the right edge)
     this.prevNow = 0;
     this.drawN = 0;
+    this.sets = null; // chartChannels(the hello's channel table); the charts are built from it
+    this.tableKey = null;
     this.buf = Object.create(null);
-    for (const ch of STORED_CHANNELS) this.buf[ch] = new Float64Array(MAX_DRAW_POINTS);
     this.nisIn = new Float64Array(MAX_DRAW_POINTS >> 1); // per bucket: NIS samples inside the bounds
     this.nisCnt = new Float64Array(MAX_DRAW_POINTS >> 1); // per bucket: finite NIS samples
     this.dec = null; // what the draw buffers hold (see copyWindow)
@@ -209,6 +236,33 @@ export class Dashboard {
     this.stats = { nisInside: NaN, nisCount: 0, stride: 1, points: 0, breaks: 0 };
     this.charts = [];
     this.timeCharts = [];
+    this.xy = null;
+  }
+
+  /**
+   * The hello's channel table (server/channels.py): builds the charts and legends from it on
+   * the first hello (later hellos with the same table change nothing; a different table
+   * rebuilds the charts and starts the ring over).
+   */
+  setChannelTable(table) {
+    const key = JSON.stringify(table);
+    if (key === this.tableKey) return;
+    this.tableKey = key;
+    this.sets = chartChannels(table);
+    this.buf = Object.create(null);
+    for (const ch of this.sets.stored) this.buf[ch] = new Float64Array(MAX_DRAW_POINTS);
+    for (const u of this.charts) u.destroy();
+    this.charts = [];
+    this.timeCharts = [];
+    this.xyBuf = null;
+    this.xyIdx = null;
+    this.dec = null;
+    this.plotCache = Object.create(null);
+    if (this.ring) {
+      const rate = this.rate;
+      this.ring = null;
+      this.ensureRing(rate);
+    }
     this.build();
   }
 
@@ -216,10 +270,11 @@ export class Dashboard {
 
   /** Allocate the ring for a sample rate (idempotent for the same rate). */
   ensureRing(rate) {
+    if (!this.sets) return; // no channel table yet (the hello brings it)
     if (this.ring && this.rate && Math.abs(rate - this.rate) / this.rate < 0.01) return;
     this.rate = rate;
     const cap = Math.min(MAX_RING_SAMPLES, Math.ceil(rate * (MAX_WINDOW_S + 2 * WINDOW_MARGIN_S)) + 64);
-    this.ring = new SampleRing(STORED_CHANNELS, cap);
+    this.ring = new SampleRing(this.sets.stored, cap);
     this.tp = NaN;
   }
 
@@ -242,6 +297,7 @@ export class Dashboard {
     const n = frame.n;
     const t = cols.t;
     if (!n || !t) return 0;
+    if (!this.sets) return 0; // no channel table yet
     if (!this.ring) {
       let rate = frame.rate;
       if (!rate && n > 1 && t[n - 1] > t[0]) rate = (n - 1) / (t[n - 1] - t[0]);
@@ -253,7 +309,6 @@ export class Dashboard {
       this.ring.clear();
       this.tp = NaN;
     }
-    this.derive(cols, n);
     // per-frame mean NIS (finite values only)
     let s = 0, m = 0;
     const nis = cols.nis;
@@ -299,18 +354,6 @@ export class Dashboard {
     return n;
   }
 
-  /** Columns the charts need that the stream does not carry under that name. */
-  derive(cols, n) {
-    if (!cols.err_true && cols.err_des_true) cols.err_true = cols.err_des_true;
-    if (!cols.err_est && cols.ee_est_x && cols.ee_des_x) {
-      if (!this.scratch || this.scratch.length < n) this.scratch = new Float64Array(Math.max(4096, n));
-      const e = this.scratch;
-      const ex = cols.ee_est_x, ey = cols.ee_est_y, dx = cols.ee_des_x, dy = cols.ee_des_y;
-      for (let i = 0; i < n; i++) e[i] = Math.hypot(ex[i] - dx[i], ey[i] - dy[i]);
-      cols.err_est = e;
-    }
-  }
-
   setWindow(seconds) {
     this.windowS = Math.max(0.5, Math.min(seconds, this.maxWindowS));
     this.dirty = true;
@@ -332,7 +375,7 @@ export class Dashboard {
   render(now) {
     const dtw = this.prevNow ? Math.min(100, now - this.prevNow) : 0;
     this.prevNow = now;
-    if (this.paused || !this.ring || this.ring.size === 0) return false;
+    if (this.paused || !this.ring || !this.xy || this.ring.size === 0) return false;
 
     // smooth clock: runs at the measured sim rate, trails the newest sample by ~1.5 frame
     // intervals, never passes it; snaps when far off (start, reconnect, window change)
@@ -386,7 +429,7 @@ export class Dashboard {
     while (n / stride > (stride === 1 ? 2 * maxBuckets : maxBuckets)) stride *= 2;
     const tWin = this.lastT - this.windowS;
     if (stride === 1) {
-      for (const ch of STORED_CHANNELS) {
+      for (const ch of this.sets.stored) {
         const src = ring.view(ch, size);
         const dst = this.buf[ch];
         for (let i = i0, j = 0; i < size; i++, j++) dst[j] = src[i];
@@ -420,7 +463,7 @@ export class Dashboard {
       const off = firstB - prev.firstB;
       const keep = Math.max(0, prev.nb - off);
       if (keep > 0) {
-        for (const ch of STORED_CHANNELS) this.buf[ch].copyWithin(0, 2 * off, 2 * prev.nb);
+        for (const ch of this.sets.stored) this.buf[ch].copyWithin(0, 2 * off, 2 * prev.nb);
         this.nisIn.copyWithin(0, off, prev.nb);
         this.nisCnt.copyWithin(0, off, prev.nb);
         q0 = 0;
@@ -470,11 +513,11 @@ export class Dashboard {
       tb[2 * q] = tv[sp ? sp[0] : a];
       tb[2 * q + 1] = tv[sp ? sp[1] : (a + e - 1) >> 1];
     }
-    for (const ch of STORED_CHANNELS) {
+    for (const ch of this.sets.stored) {
       if (ch === "t") continue;
       const src = ring.view(ch, size);
       const dst = this.buf[ch];
-      const state = STATE_CHANNELS.has(ch);
+      const state = this.sets.state.has(ch);
       for (let w = 0; w < todo.length; w++) {
         const q = todo[w], sp = splits[w];
         const [a, e] = range(q);
@@ -600,7 +643,7 @@ export class Dashboard {
     if (!this.xyIdx || this.xyIdx.length < need) {
       const cap = Math.max(need, XY_POINTS + 64);
       this.xyIdx = new Int32Array(cap);
-      this.xyBuf = Object.fromEntries(XY_CHANNELS.map((c) => [c, new Float64Array(cap)]));
+      this.xyBuf = Object.fromEntries((this.sets.charts.xy || []).map((r) => [r.name, new Float64Array(cap)]));
     }
     // view indices of the points, -1 = a break
     const idx = this.xyIdx;
@@ -616,7 +659,7 @@ export class Dashboard {
     };
     for (let i = first; i < size; i += stride) add(i);
     if (size > 0 && last !== size - 1) add(size - 1); // the newest point ends the path
-    for (const ch of XY_CHANNELS) {
+    for (const { name: ch } of this.sets.charts.xy || []) {
       const src = ring.view(ch, size);
       const dst = this.xyBuf[ch];
       for (let j = 0; j < m; j++) dst[j] = idx[j] < 0 ? NaN : src[idx[j]];
@@ -630,7 +673,7 @@ export class Dashboard {
     const m = this.xyWindow(xMax);
     const xyb = this.xyBuf;
     const sl = (ch) => xyb[ch].subarray(0, m);
-    const data = [null, [sl("ee_des_x"), sl("ee_des_y")], [sl("ee_est_x"), sl("ee_est_y")], [sl("ee_true_x"), sl("ee_true_y")]];
+    const data = [null, ...this.xyPairs.map(([x, y]) => [sl(x.name), sl(y.name)])];
     this.xyData = data;
     u.batch(() => {
       u.setData(data, false);
@@ -642,7 +685,7 @@ export class Dashboard {
   fitXY() {
     const u = this.xy;
     const data = this.xyData;
-    if (!data) return;
+    if (!u || !data) return;
     let x0 = Infinity, x1 = -Infinity, y0 = Infinity, y1 = -Infinity;
     for (let s = 1; s < data.length; s++) {
       if (!u.series[s].show) continue;
@@ -681,10 +724,12 @@ export class Dashboard {
   // -- construction ----------------------------------------------------------------------------
 
   build() {
-    const specs = timeSpecs();
+    const specs = timeSpecs(this.sets);
     const keys = { "chart-error": "error", "chart-curvature": "curvature", "chart-drives": "drives", "chart-nis": "nis" };
     for (const spec of specs) {
-      const u = this.makeTimeChart(spec, this.els[keys[spec.id]]);
+      const el = this.els[keys[spec.id]];
+      if (!el) continue;
+      const u = this.makeTimeChart(spec, el);
       this.timeCharts.push(u);
       this.charts.push(u);
     }
@@ -708,7 +753,6 @@ export class Dashboard {
   }
 
   makeTimeChart(spec, el) {
-    const buf = this.buf;
     const names = spec.series.map((s) => s.ch);
     const self = this;
     const series = [
@@ -730,7 +774,9 @@ export class Dashboard {
       drawClear: [],
       draw: [],
     };
-    if (spec.shadeController) hooks.drawClear.push((u) => shadeController(u, buf, self.drawN));
+    const loopCodes = (this.sets.byName.loop_mode_code || {}).codes || [];
+    const fault = loopCodes.indexOf("fault");
+    if (spec.shadeController) hooks.drawClear.push((u) => shadeController(u, self.buf, self.drawN, fault));
     if (spec.nisBounds) hooks.draw.push((u) => drawNisBounds(u));
     const opts = {
       class: "tchart",
@@ -750,6 +796,12 @@ export class Dashboard {
   }
 
   makeXYChart(el) {
+    // the x-y chart: the xy rows of the channel table, an x and a y row per role
+    const rows = this.sets.charts.xy || [];
+    const byRole = Object.create(null);
+    for (const r of rows) (byRole[r.role] ||= []).push(r);
+    const look = { des: [C.des, [5, 4]], est: [C.est], true: [C.tru] };
+    this.xyPairs = Object.values(byRole).filter((p) => p.length === 2);
     const path = xyPath;
     const mk = (label, stroke, width, dash) => ({
       label,
@@ -765,9 +817,9 @@ export class Dashboard {
       width: 400,
       height: 300,
       pxAlign: 0,
-      series: [{}, mk("desired", C.des, 1, [5, 4]), mk("estimated", C.est, 1), mk("true", C.tru, 1)],
+      series: [{}, ...this.xyPairs.map(([x]) => mk(x.label.replace(/ x$/, ""), ...(look[x.role] ? [look[x.role][0], 1, look[x.role][1]] : [C.des, 1])))],
       scales: { x: { time: false, auto: false, range: passRange }, y: { auto: false, range: passRange } },
-      axes: [axis({ values: ticks(1, 3), size: 26, label: "x  m", labelSize: 12 }), axis({ values: ticks(1, 3), label: "y  m", labelSize: 12, size: 48 })],
+      axes: [axis({ values: ticks(1, 3), size: 26, label: `x  ${unitOf(rows, "m")}`, labelSize: 12 }), axis({ values: ticks(1, 3), label: `y  ${unitOf(rows, "m")}`, labelSize: 12, size: 48 })],
       legend: { show: true, live: false },
       cursor: this.cursorOpts(null, { xy: true }),
       hooks: {
@@ -776,7 +828,7 @@ export class Dashboard {
       },
     };
     const empty = new Float64Array(0);
-    return new uPlot(opts, [null, [empty, empty], [empty, empty], [empty, empty]], el);
+    return new uPlot(opts, [null, ...this.xyPairs.map(() => [empty, empty])], el);
   }
 
   onTimeSelect(u) {
@@ -803,7 +855,8 @@ export class Dashboard {
   }
 
   observeSizes() {
-    const ro = new ResizeObserver(() => this.resize());
+    if (this.ro) this.ro.disconnect();
+    const ro = (this.ro = new ResizeObserver(() => this.resize()));
     for (const u of this.charts) ro.observe(u.root.parentElement);
     this.resize();
   }
@@ -864,18 +917,19 @@ function drawXYHeads(u) {
 }
 
 /** Shade the intervals where the controller was on (colour by mode) or the loop faulted. */
-function shadeController(u, buf, n) {
+function shadeController(u, buf, n, faultCode) {
   const xs = u.data[0];
   n = Math.min(n, xs.length);
   if (n < 2) return;
   const en = buf.controller_enabled, mode = buf.controller_mode_code, loop = buf.loop_mode_code;
+  if (!en || !mode || !loop) return;
   const { top, height } = u.bbox;
   const ctx = u.ctx;
   ctx.save();
   ctx.beginPath();
   ctx.rect(u.bbox.left, top, u.bbox.width, height);
   ctx.clip();
-  const keyAt = (i) => (loop[i] === 2 ? -2 : en[i] > 0.5 ? mode[i] | 0 : -1);
+  const keyAt = (i) => (loop[i] === faultCode ? -2 : en[i] > 0.5 ? mode[i] | 0 : -1);
   let i0 = 0, key = keyAt(0);
   const flush = (iEnd) => {
     if (key === -1) return;

@@ -67,6 +67,7 @@ const stream = new TelemetryStream(() => wsUrl("/ws/telemetry", { ack: "1" }), {
         if (f.events.length) showEvents(f.events);
         break;
       case "meta":
+        if (f.channelTable) dash.setChannelTable(f.channelTable);
         if (f.rate) dash.ensureRing(f.rate);
         if (f.modes && f.modes.length) setModes(f.modes);
         limitWindowOptions();

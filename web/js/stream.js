@@ -5,7 +5,8 @@
  * Normalise one WebSocket message (schema 1 of server/ws.py, docs/telemetry.md) into
  *   {kind: "data", n, columns: {field: Array}, k0, k1, kLast, step, gap, seq, stats, events}
  *   {kind: "gap", missed, stats: null, events}          ({"type": "gap", "skipped_samples"})
- *   {kind: "meta", rate, modes, loopModes, fields}       ({"type": "hello"} / "subscribed")
+ *   {kind: "meta", rate, modes, loopModes, fields, protocol, channelTable}
+ *                                                        ({"type": "hello"} / "subscribed")
  *   {kind: "error", message}                             ({"type": "error"})
  *   {kind: "ignore"}
  * JSON nulls (NaN on the server) become NaN. Never throws.
@@ -49,6 +50,9 @@ export function parseFrame(raw) {
         modes: Array.isArray(m.controller_modes) ? m.controller_modes : null,
         loopModes: Array.isArray(m.loop_modes) ? m.loop_modes : null,
         fields: Array.isArray(m.fields) ? m.fields : null,
+        protocol: num(m.protocol),
+        // the channel table (server/channels.py): the charts and legends are built from it
+        channelTable: Array.isArray(m.channel_table) ? m.channel_table : null,
         events: Array.isArray(m.recent_events) ? m.recent_events : [],
       };
     case "error":

@@ -6,7 +6,15 @@ import { SampleRing, lowerBound } from "../js/ring.js";
 import { parseFrame } from "../js/stream.js";
 import { errorMessage, fieldErrors } from "../js/api.js";
 import { formatGain } from "../js/controls.js";
-import { Dashboard, STORED_CHANNELS, NIS_BOUNDS, BREAK_PERIODS } from "../js/charts.js";
+import { execFileSync } from "node:child_process";
+import { fileURLToPath } from "node:url";
+import { Dashboard, chartChannels, NIS_BOUNDS, BREAK_PERIODS } from "../js/charts.js";
+
+// the hello's channel table, from the one table of the server (server/channels.py)
+const ROOT = fileURLToPath(new URL("../..", import.meta.url));
+const TABLE = JSON.parse(execFileSync("python3", ["-c", "import json; from server.channels import channel_table; print(json.dumps(channel_table(['off', 'paper', 'damping', 'paper+damping'])))"], { cwd: ROOT, encoding: "utf8" }));
+const SETS = chartChannels(TABLE);
+const STORED_CHANNELS = SETS.stored;
 
 test("ring keeps the newest samples contiguous across wrap-around", () => {
   const r = new SampleRing(["t", "x"], 16);
@@ -65,6 +73,7 @@ test("errorMessage reads the server's error bodies", () => {
 // a Dashboard without charts: only the data path
 function bare(ring, windowS) {
   const d = Object.create(Dashboard.prototype);
+  d.sets = SETS;
   d.buf = Object.fromEntries(STORED_CHANNELS.map((c) => [c, new Float64Array(4096)]));
   d.nisIn = new Float64Array(2048);
   d.nisCnt = new Float64Array(2048);
@@ -156,7 +165,8 @@ function wireFrame(i0, i1, side, extra = {}) {
   const data = { t: Array.from({ length: n }, (_, j) => (i0 + j) / 1000) };
   const val = (v) => Array.from({ length: n }, () => v);
   for (const c of ["ee_des_x", "ee_true_x"]) data[c] = val(side === 1 ? 0.4 : 0.5);
-  data.ee_est_x = val((side === 1 ? 0.4 : 0.5) + side / 1000); // err_est = side / 1000
+  data.ee_est_x = val((side === 1 ? 0.4 : 0.5) + side / 1000);
+  data.err_est = val(side / 1000); // |est - des|
   for (const c of ["ee_des_y", "ee_est_y", "ee_true_y"]) data[c] = val(side === 1 ? 0.8 : 0.7);
   for (const c of ["err_des_true", "err_est_true", "s1_meas", "s2_meas", "s1_corr", "kappa_meas_1", "kappa_est_1", "nis"]) data[c] = val(side);
   for (const c of ["controller_enabled", "controller_mode_code", "loop_mode_code"]) data[c] = val(1);
@@ -165,7 +175,7 @@ function wireFrame(i0, i1, side, extra = {}) {
   return parseFrame(JSON.stringify({ type: "frame", seq: 1, k0, k1: kNext, gap: 0, n, step: 4, data, events: [], ...extra }));
 }
 
-const PLOT_CHANNELS = ["err_est", "err_true", "err_est_true", "s1_meas", "s2_meas", "s1_corr", "kappa_meas_1", "kappa_est_1", "nis", "nis_fmean"];
+const PLOT_CHANNELS = ["err_est", "err_des_true", "err_est_true", "s1_meas", "s2_meas", "s1_corr", "kappa_meas_1", "kappa_est_1", "nis", "nis_fmean"];
 
 /** The drawn window has a null between the two sides of the hole [tA, tB] and no point mixes them. */
 function assertBroken(d, tA, tB, label) {
@@ -290,4 +300,21 @@ test("formatGain: what the box shows is what the slider gets", () => {
   assert.equal(formatGain(12.345678), "12.3457");
   assert.equal(formatGain(0.05), "0.05");
   assert.equal(Number(formatGain(5.5)), 5.5);
+});
+
+test("the charts' series come from the channel table", () => {
+  const names = (chart) => (SETS.charts[chart] || []).map((r) => r.name);
+  assert.deepEqual(names("error"), ["err_est", "err_des_true", "err_est_true"]);
+  assert.deepEqual(names("curvature").slice(0, 3), ["kappa_meas_1", "kappa_est_1", "kappa_true_1"]);
+  assert.deepEqual(names("drives"), ["s1_meas", "s2_meas", "s1_est", "s2_est", "s1_corr", "s2_corr"]);
+  assert.deepEqual(names("nis"), ["nis"]);
+  assert.equal(names("xy").length, 6);
+  for (const c of ["controller_enabled", "controller_mode_code", "loop_mode_code"]) {
+    assert.ok(SETS.stored.includes(c) && SETS.state.has(c), c);
+  }
+  assert.deepEqual(SETS.byName.loop_mode_code.codes, ["idle", "running", "fault"]);
+  assert.equal(SETS.byName.err_est.display.unit, "mm");
+  const h = parseFrame(JSON.stringify({ type: "hello", protocol: 2, channel_table: TABLE, recent_events: [] }));
+  assert.equal(h.protocol, 2);
+  assert.equal(h.channelTable.length, TABLE.length);
 });
