@@ -6,8 +6,6 @@ import { Dashboard } from "./charts.js";
 import { Controls } from "./controls.js";
 
 const $ = (id) => document.getElementById(id);
-const DEFAULT_MODES = ["off", "paper", "damping", "paper+damping"]; // estimator_core.controller
-const LOOP_MODES = ["idle", "running", "fault"]; // server.telemetry.LOOP_MODES
 
 // ---- test hook (kept to exactly the documented keys) ----
 const stats = { fps: 0, frames: 0, gaps: 0, samples: 0, connected: false, lastK: null };
@@ -28,7 +26,13 @@ const dash = new Dashboard(
 window.__dash = { dash, controls, info: { ignored: 0, gapSamples: 0, lastStats: null, lastState: null } };
 const info = window.__dash.info;
 
-let modes = DEFAULT_MODES;
+let modes = []; // the controller modes, from the hello / config (the selector shows "…" until then)
+
+/** The names of a coded channel (controller and loop modes), from the hello's channel table. */
+function codesOf(name) {
+  const row = dash.sets && dash.sets.byName ? dash.sets.byName[name] : null;
+  return (row && row.codes) || [];
+}
 let lastStreamCtl = "";
 
 // ---------------------------------------------------------------------------------- stream
@@ -144,7 +148,9 @@ function streamController(cols, n) {
   const key = `${e}|${m}|${l}`;
   if (key === lastStreamCtl) return;
   lastStreamCtl = key;
-  controls.showController({ enabled: e > 0.5, mode: modes[m] || null, fault: l === 2 ? true : undefined }, "stream");
+  const mode = codesOf("controller_mode_code")[m] || modes[m] || null;
+  const fault = codesOf("loop_mode_code")[l] === "fault";
+  controls.showController({ enabled: e > 0.5, mode, fault: fault ? true : undefined }, "stream");
 }
 
 // ---------------------------------------------------------------------------- status panel
@@ -174,7 +180,7 @@ function updateStatusText() {
   const st = info.lastState;
   const lastLoop = dash.ring ? dash.ring.last("loop_mode_code") : NaN;
   const loopEl = $("loop-state");
-  const mode = (st && st.mode) || LOOP_MODES[lastLoop] || (s && s.state) || "–";
+  const mode = (st && st.mode) || codesOf("loop_mode_code")[lastLoop] || (s && s.state) || "–";
   loopEl.textContent = mode + (st && st.halted ? " (halted)" : "");
   loopEl.className = mode === "fault" || (st && st.halted) ? "bad" : "";
   $("sample-k").textContent = stats.lastK != null ? String(stats.lastK) : "–";
