@@ -84,7 +84,8 @@ def serve_internal(port: int, speed: float) -> None:
 
     @app.get("/api/health")
     async def health() -> dict:
-        return {"ok": client.stats()["heartbeat_age_s"] < 0.1}
+        age = client.stats()["heartbeat_age_s"]
+        return {"ok": age is not None and age < 0.1}
 
     sock = socket.socket()
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)

@@ -150,7 +150,7 @@ class GainsUpdate(Request):
         unit = "1/s^2" if info.field_name == "P" else "1/s"
         if not lo <= value <= hi:
             raise ValueError(f"{value:g} is outside the validated (stable) box [{lo:g}, "
-                             f"{hi:g}] {unit} (stability map, README); send "
+                             f"{hi:g}] {unit} (stability map, docs/controller.md); send "
                              f'"allow_unstable": true to use it anyway')
         return value
 

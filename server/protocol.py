@@ -36,8 +36,9 @@ JSON at the HTTP edge only: :func:`to_plain` (dataclasses to dicts, tuples to li
 
 Why plain frozen dataclasses: the messages are pickled through ``multiprocessing`` queues
 (which pickles dataclasses, and the planned motions they carry, as they are), they cost
-nothing to build in the loop between batches, they import nothing heavy (the loop process and
-the web process both import this module), and they cannot be changed after they are sent.
+nothing to build in the loop between batches, they import no kernels (only the controller's
+mode names, from ``estimator_core.controller``; the loop process and the web process both
+import this module), and they cannot be changed after they are sent.
 Validation of the values stays where it is: pydantic at the HTTP edge
 (:mod:`server.api_models`) and the loop's own checks (which also guard the compatibility
 path), so a dataclass here only fixes names and types; msgspec or pydantic models would add a
@@ -57,9 +58,6 @@ from server.jsonable import jsonable
 
 LOOP_STATES = ("starting", "warming_up", "running", "stopped", "error")
 SCHEDULING = ("normal", "nice", "fifo")  # scheduling_code
-GAIN_NAMES = ("P", "D", "K", "velocity_error_hz", "acceleration_hz", "gauge_hz",
-              "return_frequency_hz")
-ESTIMATOR_SETTINGS = ("sigma_m", "q_position", "q_velocity", "q_offset", "sigma_kappa")
 STOP_DURATION_S = 0.4  # default smooth-stop time (one period of the 2.5 Hz mode)
 
 
@@ -83,6 +81,8 @@ class Command:
 
     name: ClassVar[str] = ""
     _unknown: ClassVar[str] = "{name} takes no argument(s) {unknown}; allowed: {allowed}"
+    #: fields that may be given as None explicitly (elsewhere None only means "not given")
+    _none_allowed: ClassVar[frozenset[str]] = frozenset()
 
     def arguments(self) -> dict[str, Any]:
         """The given arguments (fields that are not None), for the event log."""
@@ -107,6 +107,7 @@ class SetGains(Command):
 
     name: ClassVar[str] = "set_gains"
     _unknown: ClassVar[str] = "unknown gain(s) {unknown}; allowed: {allowed}"
+    _none_allowed: ClassVar[frozenset[str]] = frozenset({"allow_unstable"})
     P: float | None = None
     D: float | None = None
     K: float | None = None
@@ -117,12 +118,18 @@ class SetGains(Command):
     allow_unstable: bool | None = None
 
     def changes(self) -> dict[str, Any]:
-        return {n: getattr(self, n) for n in GAIN_NAMES if getattr(self, n) is not None}
+        return {n: v for n, v in self.arguments().items() if n != "allow_unstable"}
+
+
+#: The tunable gains (every field of SetGains but the opt-in).
+GAIN_NAMES: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(SetGains)
+                                    if f.name != "allow_unstable")
 
 
 @dataclass(frozen=True)
 class SetController(Command):
     name: ClassVar[str] = "set_controller"
+    _none_allowed: ClassVar[frozenset[str]] = frozenset({"mode"})
     enabled: bool
     mode: str | None = None  # None: keep the current mode
 
@@ -154,6 +161,10 @@ class SetEstimator(Command):
 
     def changes(self) -> dict[str, Any]:
         return self.arguments()
+
+
+#: The estimator's live settings (the fields of SetEstimator).
+ESTIMATOR_SETTINGS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(SetEstimator))
 
 
 @dataclass(frozen=True)
@@ -205,6 +216,17 @@ def command_from(name: Any, kwargs: Any = None) -> Command:
     if unknown:
         raise ValueError(cls._unknown.format(name=name, unknown=sorted(unknown),
                                              allowed=allowed))
+    nones = sorted(k for k, v in kwargs.items() if v is None and k not in cls._none_allowed)
+    if nones:
+        raise ValueError(f"{name}: {', '.join(nones)} must be given a value, got None (leave "
+                         f"{'it' if len(nones) == 1 else 'them'} out to keep the current "
+                         f"value)")
+    required = [f.name for f in dataclasses.fields(cls)
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+    missing = [n for n in required if n not in kwargs]
+    if missing:
+        raise ValueError(f"{name} needs {', '.join(repr(n) for n in missing)}; allowed: "
+                         f"{allowed}")
     return cls(**kwargs)
 
 

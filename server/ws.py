@@ -60,7 +60,6 @@ MAX_CLIENT_MESSAGE = 4096  # characters
 QUERY_PARAMETERS = ("fps", "channels", "ack", "token")
 CLIENT_MESSAGE_KEYS = ("subscribe", "ack")
 
-_SHAPE_FIELDS = WS_GROUP_FIELDS["shape"]
 
 #: Subscribable channels -> the frame's ``data`` fields they carry (``t`` always comes along);
 #: the ``group`` column of the channel table (server.channels).
@@ -329,7 +328,7 @@ class _Client:
 class TelemetryHub:
     """Frames of the loop's telemetry for any number of WebSocket clients.
 
-    ``client``: a :class:`server.loop.LoopClient` (``reader``, ``stats``, optionally
+    ``client``: a :class:`server.loop.LoopClient` (``reader``, ``read_stats``, optionally
     ``events_since``). ``max_lag_s``: a client whose next frame is older than this skips
     ahead (and the group readers skip samples older than this). ``max_unacked``: frames in
     flight per client in ack mode. ``stall_close_s``: a client whose send stays blocked this

@@ -535,3 +535,42 @@ def test_loop_process_rejects_bad_settings():
         LoopProcess(start_method="fork")
     with pytest.raises(ValueError):
         LoopProcess(ring_seconds=0.5)
+
+
+def test_bad_untyped_commands_are_rejected_with_a_clear_message_and_change_nothing():
+    """None where None only means "not given", a missing required argument: rejected in the
+    loop (counted), as before the typed protocol; nothing applied."""
+    from server.protocol import Untyped
+
+    core = LoopCore(seed=0)
+    before = core.command(Untyped("get_gains", {})).result
+    for name, kwargs, words in (("set_gains", {"P": None}, "P must be given a value"),
+                                ("set_estimator", {"sigma_m": None}, "sigma_m must be given"),
+                                ("stop", {"duration": None}, "duration must be given"),
+                                ("set_controller", {}, "set_controller needs 'enabled'")):
+        reply = core.command(Untyped(name, kwargs))
+        assert not reply.ok and reply.kind == "invalid" and words in reply.error, reply
+    assert core.commands_rejected == 4 and core.commands_applied == 0
+    assert core.command(Untyped("get_gains", {})).result == before
+    # None stays allowed where it has a meaning: keep the mode, keep the opt-in
+    assert core.command(Untyped("set_gains", {"P": 6.0, "allow_unstable": None})).ok
+    assert core.command(Untyped("set_controller", {"enabled": False, "mode": None})).ok
+
+
+class _Undecodable:
+    """Pickles fine, fails to unpickle (1 / 0 in the loop process)."""
+
+    def __reduce__(self):
+        import operator
+
+        return operator.truediv, (1, 0)
+
+
+def test_a_message_that_does_not_unpickle_is_rejected_and_the_loop_lives(loop):
+    _, client = loop
+    rejected = client.stats()["commands_rejected"]
+    client._cmd_q.put(_Undecodable())
+    wait_for(lambda: client.stats()["commands_rejected"] == rejected + 1, 10.0,
+             "the undecodable message counted as rejected")
+    assert client.command("get_state")["ok"]
+    assert client.stats()["state"] == "running"

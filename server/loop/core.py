@@ -69,7 +69,7 @@ from server.telemetry import (
 )
 
 BATCH = 40  # samples per batch
-FLAG_FAULT = 8  # rig_emulator.closedloop.FLAG_FAULT (not imported: keeps numba out of here)
+FLAG_FAULT = 8  # = rig_emulator.closedloop.FLAG_FAULT (to be defined once)
 FAULT_BITS = FLAG_NONFINITE | FLAG_FAULT | FLAG_SATURATED  # clamped commands latch a fault
 
 
@@ -302,6 +302,10 @@ class LoopCore:
         return Reply(ok=True, k=self.k, result=result)
 
     # gains and controller
+
+    def count_rejected(self) -> None:
+        """A message the pacer could not even hand over (not a Request, or undecodable)."""
+        self.commands_rejected += 1
     def _gains(self) -> Gains:
         p = self.loop.params
         hp = p.highpass

@@ -40,7 +40,7 @@ from server.protocol import (
     Request,
     Shutdown,
 )
-from server.telemetry import SharedRecord, TelemetryRing
+from server.telemetry import TELEMETRY_CHANNELS, LayoutMismatch, SharedRecord, TelemetryRing
 
 PERIOD_S = 0.010  # wall time per batch at speed 1
 MAX_CATCHUP = 2  # batches run back to back before the schedule slips
@@ -135,7 +135,13 @@ class _Pacer:
                 return False
             except (EOFError, OSError):
                 return True  # the parent's end is gone
+            except Exception as err:  # a message that does not unpickle: rejected, loop lives
+                self.core.count_rejected()
+                self.reply_q.put(Reply.rejected("invalid", f"undecodable command "
+                                                           f"({type(err).__name__}: {err})"))
+                continue
             if not isinstance(msg, Request):
+                self.core.count_rejected()
                 self.reply_q.put(Reply.rejected("invalid", f"not a server.protocol.Request: "
                                                            f"{type(msg).__name__}"))
                 continue
@@ -209,8 +215,18 @@ def child_main(settings: LoopSettings, ring_name: str, stats_name: str, cmd_q,
                reply_q) -> None:
     """Entry point of the loop process."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the parent, which stops us
-    stats = SharedRecord.attach(stats_name, STATS_FIELDS, STATS_LAYOUT_HASH)
-    ring = TelemetryRing.attach(ring_name)
+    try:  # a layout the parent does not share is reported to it, not only to our stderr
+        stats = SharedRecord.attach(stats_name, STATS_FIELDS, STATS_LAYOUT_HASH)
+        ring = TelemetryRing.attach(ring_name)
+        if ring.channels != TELEMETRY_CHANNELS:
+            raise LayoutMismatch(f"the telemetry ring's columns differ from this process's "
+                                 f"({len(ring.channels)} vs {len(TELEMETRY_CHANNELS)}): the "
+                                 "writer and the reader run different versions; restart both")
+    except BaseException:
+        reply_q.put(LoopFailed(traceback.format_exc()))
+        reply_q.close()
+        reply_q.join_thread()
+        raise
 
     def state(name: str) -> None:
         stats.local[stats.index["state"]] = LOOP_STATES.index(name)
