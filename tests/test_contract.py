@@ -219,3 +219,19 @@ def test_openapi_normalisation_of_parameters_refs_and_unions():
     assert fields["items"] == {"type": "array[object]", "required": False,
                                "items": {"fields": {"x": {"type": "number", "required": True}}}}
     assert fields["pair"] == {"type": "null|tuple[integer,integer]", "required": False}
+
+
+def test_a_channel_dropped_from_a_group_or_a_message_field_removed_fails(current):
+    ws = copy.deepcopy(current["websocket.json"])
+    groups = next(v for k, v in ws.items() if k.endswith("channel groups"))
+    groups["error"]["members"].remove("err_des_true")
+    with pytest.raises(AssertionError, match=r"removed: .*error > members > 'err_des_true'"):
+        check("websocket.json", current["websocket.json"], ws)
+    msgs = copy.deepcopy(current["loop_messages.json"])
+    del msgs["LoopStats"]["fields"]["heartbeat_age_s"]
+    with pytest.raises(AssertionError, match=r"removed: .*LoopStats > fields > heartbeat_age_s"):
+        check("loop_messages.json", current["loop_messages.json"], msgs)
+    msgs = copy.deepcopy(current["loop_messages.json"])
+    msgs["LoopStats"]["fields"]["new_counter"] = {"type": "int", "required": True}
+    assert [d.where for d in check("loop_messages.json", current["loop_messages.json"], msgs)
+            ] == ["loop_messages.json > LoopStats > fields > new_counter"]

@@ -15,7 +15,8 @@ Surfaces (one snapshot file each, in this folder; :data:`SURFACES`):
   ``null|T`` (``null`` first, the others sorted). Titles, descriptions, defaults, bounds and
   schema names are left out: they are text or values, not shape, and change with pydantic or
   FastAPI versions. Many reply fields are declared ``dict[str, Any]`` today and recorded as
-  ``object``; their typed models come with issue 11 section 1.
+  ``object`` here; their fields are pinned through the loop's typed messages
+  (``loop_messages.json``).
 * ``cli.json`` -- every ``flexrig`` command (``"flexrig simulate"``) and its options from
   :func:`server.cli.build_parser` (nothing is run): option strings, action, value type (the
   converter's function name without its leading underscore; ``string`` without one), choices,
@@ -26,18 +27,24 @@ Surfaces (one snapshot file each, in this folder; :data:`SURFACES`):
 * ``websocket.json`` -- the ``/ws/telemetry`` hello message's fields and their JSON types, from
   :func:`server.ws.hello_message` fed by a hub that is built but not started
   (:meth:`server.ws.TelemetryHub.describe`; no server). An array whose value is empty in a fresh
-  hub (``recent_events``) is recorded as ``array``.
+  hub (``recent_events``) is recorded as ``array``. Also the fields of every channel group
+  (``members``, as a set) and every row of the channel table (unit, type, group, code names)
+  from :mod:`server.channels`.
+* ``loop_messages.json`` -- the fields of the loop's typed messages whose contents reach
+  clients (:mod:`server.protocol`: ``LoopStats``, ``LoopState``, motion summaries, replies,
+  ``Event``): per type, each field's annotation and whether it is required.
 
 Not recorded: the keys of the ``--json`` results of the CLI. They are built as plain dicts; a
 snapshot taken from runs would freeze whatever one run printed, so they are snapshotted once
 issue 11 section 1 gives them typed result schemas.
 
 The rule (:func:`compare`): the snapshot and the current contract are walked together. A key of
-the snapshot missing now is *removed*; a value that differs is *changed* (``enum``, ``choices``
-and ``option_strings`` are compared as sets: a value gone is *removed*, a new one an
-addition); a key that is new now is an *addition*. Removals and changes fail the test; additions
-pass, and the test warns that the snapshot can be updated. Update (writes every file, additions
-and deliberate changes alike)::
+the snapshot missing now is *removed*; a value that differs is *changed* (``enum``,
+``choices``, ``option_strings`` and ``members`` are compared as sets: a value gone is
+*removed*, a new one an addition); a key that is new now is an *addition*. Removals, changes
+and a new *required* request field or CLI flag fail the test; other additions pass, and the
+test warns that the snapshot can be updated. Update (writes every file, additions and
+deliberate changes alike)::
 
     python3 -m tests.contract --update
 
@@ -58,7 +65,7 @@ from types import SimpleNamespace
 from typing import Any
 
 HERE = Path(__file__).resolve().parent
-SET_KEYS = frozenset({"enum", "choices", "option_strings"})
+SET_KEYS = frozenset({"enum", "choices", "option_strings", "members"})
 HTTP_METHODS = ("get", "put", "post", "delete", "patch", "options", "head", "trace")
 PARAMETER_PLACES = ("path", "query", "header", "cookie")
 
@@ -117,7 +124,7 @@ def _new_requirement(d: Difference) -> bool:
     """An added request field, parameter or CLI flag that is required: existing clients and
     scripts do not send it, so it breaks them like a removal (replies may gain anything)."""
     return (d.kind == "added" and isinstance(d.new, dict) and d.new.get("required") is True
-            and " > reply" not in d.where)
+            and d.where.startswith(("http.json", "cli.json")) and " > reply" not in d.where)
 
 
 def breaking(differences: list[Difference]) -> list[Difference]:
@@ -408,7 +415,38 @@ def websocket_contract() -> dict[str, Any]:
         hub.describe(), client_id=1, fps=hub.default_fps, ack=False,
         subscribed=ws.ordered_channels(channels),
         fields=["t", *ws.FrameEncoder(channels, hub.ring_channels).fields], recent_events=[])
-    return {f"{ws.PATH} hello": {"fields": _value_fields(hello)}}
+    from server.channels import channel_table
+
+    groups = {name: {"members": list(fields)} for name, fields in ws.WS_CHANNELS.items()}
+    rows = {row["name"]: {k: row[k] for k in ("unit", "type", "group", "codes")
+                          if row.get(k) is not None}
+            for row in channel_table(list(hub.describe().get("controller_modes") or []))}
+    for row in rows.values():
+        if "codes" in row:
+            row["codes"] = {"members": list(row["codes"])}
+    return {f"{ws.PATH} hello": {"fields": _value_fields(hello)},
+            f"{ws.PATH} channel groups": groups,
+            f"{ws.PATH} channel table": rows}
+
+
+def loop_messages_contract() -> dict[str, Any]:
+    """The fields of the loop's typed messages whose contents reach clients (``server.protocol``:
+    the loop state and statistics in ``/api/state`` and ``/api/health``, motion summaries,
+    replies and events): per type, its fields with their annotation and whether required."""
+    import dataclasses
+
+    from server import protocol
+
+    out: dict[str, Any] = {}
+    for cls in (protocol.LoopStats, protocol.LoopState, protocol.MotionSummary,
+                protocol.PartSummary, protocol.Gains, protocol.ControllerState,
+                protocol.ControllerStatus, protocol.EstimatorStatus, protocol.EstimatorTuning,
+                protocol.TrajectoryStarted, protocol.Stopping, protocol.Reply, protocol.Event):
+        out[cls.__name__] = {"fields": {
+            f.name: {"type": str(f.type), "required": f.default is dataclasses.MISSING
+                     and f.default_factory is dataclasses.MISSING}
+            for f in dataclasses.fields(cls)}}
+    return out
 
 
 def _value_fields(obj: dict[str, Any]) -> dict[str, Any]:
@@ -429,6 +467,7 @@ SURFACES: dict[str, Callable[[], dict[str, Any]]] = {
     "cli.json": cli_contract,
     "record_csv.json": record_csv_contract,
     "websocket.json": websocket_contract,
+    "loop_messages.json": loop_messages_contract,
 }
 
 
