@@ -99,6 +99,12 @@ def _kappa() -> tuple[Channel, ...]:
                  for w in ("meas", "est", "true") for i in (1, 2, 3))
 
 
+def _drives(role: str, group: str, display: Display) -> tuple[Channel, ...]:
+    """Drive 1 and 2 of one quantity (measured, estimated or the controller's correction)."""
+    return tuple(Channel(f"s{i}_{role}", "m", group=group, label=f"s{i} {role}", chart="drives",
+                         role=role, index=i, display=display) for i in (1, 2))
+
+
 def _shape() -> tuple[Channel, ...]:
     true = (Channel("s1_true", "m", group="shape", label="s1 true"),
             Channel("s2_true", "m", group="shape", label="s2 true"),
@@ -124,18 +130,8 @@ CHANNELS: tuple[Channel, ...] = (
             display=_MM),
     Channel("err_true", "m", label="|true − des|"),
     *_kappa(),
-    Channel("s1_meas", "m", group="drives", label="s1 meas", chart="drives", role="meas",
-            index=1, display=_POS),
-    Channel("s2_meas", "m", group="drives", label="s2 meas", chart="drives", role="meas",
-            index=2, display=_POS),
-    Channel("s1_est", "m", group="drives", label="s1 est", chart="drives", role="est",
-            index=1, display=_POS),
-    Channel("s2_est", "m", group="drives", label="s2 est", chart="drives", role="est",
-            index=2, display=_POS),
-    Channel("s1_corr", "m", group="corrections", label="s1 corr", chart="drives", role="corr",
-            index=1, display=_MM),
-    Channel("s2_corr", "m", group="corrections", label="s2 corr", chart="drives", role="corr",
-            index=2, display=_MM),
+    *_drives("meas", "drives", _POS), *_drives("est", "drives", _POS),
+    *_drives("corr", "corrections", _MM),
     Channel("controller_enabled", "", "int", group="controller", label="controller on"),
     Channel("controller_mode_code", "", "code", group="controller", label="controller mode",
             codes="controller_modes"),

@@ -252,9 +252,21 @@ def render_stability_table(f: dict) -> str:
     return "\n".join(rows)
 
 
+def _ctrl(f: dict, case: str, key: str, seed: int = 0) -> Any:
+    """A figure of one controller run (``controller.CASE.seedS.KEY``)."""
+    return _v(f, f"controller.{case}.seed{seed}.{key}")
+
+
+def _ctrl_gains(f: dict, case: str, k: bool = False) -> str:
+    """A controller case's gains as "P, D" (", K k" with ``k``)."""
+    g = f"controller.{case}."
+    text = f"{_v(f, g + 'P'):g}, {_v(f, g + 'D'):g}"
+    return text + (f", K {_v(f, g + 'K'):g}" if k else "")
+
+
 def render_controller_table(f: dict) -> str:
     def v(case, key, seed=0):
-        return _v(f, f"controller.{case}.seed{seed}.{key}")
+        return _ctrl(f, case, key, seed)
 
     def settle(x):
         return f"never ({CONTROLLER_HOLD_S:g} s)" if x is None else sig(x)
@@ -264,9 +276,7 @@ def render_controller_table(f: dict) -> str:
                 f"{sig(v(case, 'correction_acceleration_max'))} m/s²")
 
     def gains(case, k=False):
-        g = f"controller.{case}."
-        text = f"{_v(f, g + 'P'):g}, {_v(f, g + 'D'):g}"
-        return text + (f", K {_v(f, g + 'K'):g}" if k else "")
+        return _ctrl_gains(f, case, k)
 
     def rng(key, n=3):
         lo = _v(f, f"controller.paper+damping.{key}_min")
@@ -320,14 +330,6 @@ def render_controller_table(f: dict) -> str:
         rows.append(f"| {label}: `off` / `paper+damping` | " + " | ".join(cells)
                     + f" | {corr(b)} |")
     return "\n".join(rows)
-
-
-def _ctrl(f: dict, case: str, key: str, seed: int = 0) -> Any:
-    return _v(f, f"controller.{case}.seed{seed}.{key}")
-
-
-def _ctrl_gains(f: dict, case: str) -> str:
-    return f"{_v(f, f'controller.{case}.P'):g}, {_v(f, f'controller.{case}.D'):g}"
 
 
 def _feedthrough_text(f: dict) -> str:
