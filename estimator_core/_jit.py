@@ -15,18 +15,24 @@ import numba
 from numba import njit as _numba_njit
 
 _PACKAGES = ("estimator_core", "rig_emulator")
+_ROOT = Path(__file__).resolve().parents[1]
+
+
+def kernel_sources() -> list[Path]:
+    """Every module that may hold kernels: the .py files of estimator_core and rig_emulator and
+    of all their subpackages, in a fixed order (what the cache key, the figures stamp and the
+    borrowing test walk)."""
+    return [p for pkg in _PACKAGES for p in sorted((_ROOT / pkg).rglob("*.py"))]
 
 
 def source_hash(extra: tuple[str, ...] = ()) -> str:
-    """Hash (name and content) of every module that holds kernels -- the .py files of
-    estimator_core and rig_emulator -- and of the ``extra`` files (paths relative to the
-    repository root). The numba cache key and, with the figures module, the stamp of
-    docs/figures.json (``server.figures.stamp_hash``)."""
-    root = Path(__file__).resolve().parents[1]
+    """Hash (path relative to the repository and content) of every module of
+    :func:`kernel_sources` and of the ``extra`` files (paths relative to the repository root).
+    The numba cache key and, with the figures module, the stamp of docs/figures.json
+    (``server.studies.figures.stamp_hash``). A moved module changes it as an edited one does."""
     h = hashlib.sha256()
-    paths = [p for pkg in _PACKAGES for p in sorted((root / pkg).glob("*.py"))]
-    for path in paths + [root / e for e in extra]:
-        h.update(path.name.encode())
+    for path in kernel_sources() + [_ROOT / e for e in extra]:
+        h.update(path.relative_to(_ROOT).as_posix().encode())
         h.update(path.read_bytes())
     return h.hexdigest()[:16]
 
@@ -55,7 +61,7 @@ def _configure_cache() -> None:
     sibling directories of other sources are removed once unused for a day (a process still
     running an older source -- a long figures run beside an edit -- keeps writing to its own
     directory; removing it at once made numba fail in that process)."""
-    root = Path(__file__).resolve().parents[1]
+    root = _ROOT
     base = Path(os.environ.get("NUMBA_CACHE_DIR") or root / ".numba_cache")
     target = base / _kernel_source_hash()
     try:

@@ -23,6 +23,7 @@ import numpy as np
 
 ENV_VAR = "FLEXRIG_SETUP_CACHE_DIR"
 _ROOT = Path(__file__).resolve().parents[1]
+_PACKAGE = Path(__file__).resolve().parent
 _DEFAULT_BASE = _ROOT / ".setup_cache"
 _dirs: dict[tuple[str, tuple[str, ...]], Path | None] = {}
 
@@ -32,15 +33,15 @@ def _code_hash(sources: tuple[str, ...]) -> str:
 
     h = hashlib.sha256(f"numpy {np.__version__} scipy {scipy.__version__}".encode())
     for name in sources:
-        path = Path(__file__).with_name(name)
+        path = _PACKAGE / name
         h.update(name.encode())
         h.update(path.read_bytes())
     return h.hexdigest()[:16]
 
 
 def cache_dir(sources: tuple[str, ...]) -> Path | None:
-    """The directory for results computed by the modules ``sources`` (file names in this
-    package), created on first use; None when it cannot be created (read-only tree)."""
+    """The directory for results computed by the modules ``sources`` (paths relative to
+    estimator_core/), created on first use; None when it cannot be created (read-only tree)."""
     base = Path(os.environ.get(ENV_VAR) or _DEFAULT_BASE)
     if (str(base), sources) in _dirs:
         return _dirs[str(base), sources]

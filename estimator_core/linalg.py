@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._jit import njit
+from estimator_core._jit import njit
 
 
 @njit

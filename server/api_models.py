@@ -2,7 +2,7 @@
 
 Requests forbid unknown fields and take finite JSON numbers only (no strings, no booleans for
 numbers); lengths in m, times in s, frequencies in Hz. The bounds of the gains come from
-estimator_core.controller, so the API and the loop agree.
+estimator_core.control.controller, so the API and the loop agree.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
-from estimator_core.controller import (
+from estimator_core.control.controller import (
     CONTROLLER_MODES,
     D_BOUNDS,
     EXPLORE_BOUNDS,
@@ -19,7 +19,7 @@ from estimator_core.controller import (
     P_BOUNDS,
     RETURN_BOUNDS_HZ,
 )
-from estimator_core.shaping import SHAPER_KINDS
+from estimator_core.motion.shaping import SHAPER_KINDS
 
 CORNER_BOUNDS_HZ = (0.0, 2.0)  # high-pass corners (0 = bypass), contract of set_gains
 TRAJECTORY_TYPES = ("line", "circle", "p2p")
@@ -268,7 +268,7 @@ class ConfigReply(Reply):
 
 
 def gain_bounds() -> dict[str, Any]:
-    """The bounds of every tunable gain, from estimator_core.controller (one source)."""
+    """The bounds of every tunable gain, from estimator_core.control.controller (one source)."""
     return {"P": {"range": list(P_BOUNDS), "unit": "1/s^2"},
             "D": {"range": list(D_BOUNDS), "unit": "1/s"},
             "K": {"range": list(K_BOUNDS), "unit": "1/s"},

@@ -121,8 +121,8 @@ class Runtime:
 
     def start(self) -> None:
         """Start the loop process (blocks until its kernels are loaded) and the planner."""
-        from estimator_core.controller import ControllerParameters
-        from rig_emulator.closedloop import ClosedLoopConfig
+        from estimator_core.control.controller import ControllerParameters
+        from rig_emulator.loop.closedloop import ClosedLoopConfig
         from server import planning
         from server.loop import LoopProcess
 

@@ -24,7 +24,7 @@ from typing import Any
 #: the ``err_est`` field of the ``error`` group to schema 1 (additions only).
 PROTOCOL_VERSION = 2
 
-MAX_DRAWN_MODES = 10  # estimator_core.modes.MAX_MODES
+MAX_DRAWN_MODES = 10  # estimator_core.model.modes.MAX_MODES
 LOOP_MODES: tuple[str, ...] = ("idle", "running", "fault")  # loop_mode_code
 #: Channel types: a float; an integer; an integer code naming an entry of ``codes``.
 KINDS = ("float", "int", "code")

@@ -22,11 +22,11 @@ from typing import Any
 
 import numpy as np
 
-from estimator_core.controller import CONTROLLER_MODES, FEEDTHROUGH_SOURCES
-from estimator_core.modes import MAX_MODES, MODE_FAMILIES
+from estimator_core.control.controller import CONTROLLER_MODES, FEEDTHROUGH_SOURCES
+from estimator_core.model.modes import MAX_MODES, MODE_FAMILIES
+from estimator_core.motion.shaping import SHAPER_KINDS
+from estimator_core.motion.trajectories import validate_trajectory
 from estimator_core.params import RigParameters
-from estimator_core.shaping import SHAPER_KINDS
-from estimator_core.trajectories import validate_trajectory
 from server.jsonable import jsonable as _jsonable
 from server.planning import TRAJECTORY_TYPES, TrajectorySpec, trajectory_from_spec
 
@@ -188,7 +188,7 @@ def _xy(point: tuple[float, float]) -> str:
 
 def _gains_help() -> str:
     """``--gains`` help from the controller's own bounds and mode defaults (never copied)."""
-    from estimator_core.controller import D_BOUNDS, P_BOUNDS, ControllerParameters
+    from estimator_core.control.controller import D_BOUNDS, P_BOUNDS, ControllerParameters
 
     paper, both = (ControllerParameters.for_mode(m) for m in ("paper", "paper+damping"))
     return (f"PD gains in s^-2,s^-1, validated in P in [{P_BOUNDS[0]:g}, {P_BOUNDS[1]:g}] and "
@@ -197,7 +197,7 @@ def _gains_help() -> str:
 
 
 def _damping_gain_help() -> str:
-    from estimator_core.controller import K_BOUNDS, ControllerParameters
+    from estimator_core.control.controller import K_BOUNDS, ControllerParameters
 
     return (f"modal damping gain K in s^-1, added to 2 zeta_1 omega_1, in [{K_BOUNDS[0]:g}, "
             f"{K_BOUNDS[1]:g}] (default {ControllerParameters.for_mode('damping').K:g})")
@@ -325,7 +325,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_json(p)
     p.set_defaults(func=_cmd_simulate, _parser=p)
 
-    from rig_emulator.closedloop import REST_DURATION_S, REST_SEEDS, STABILITY_D, STABILITY_P
+    from rig_emulator.loop.closedloop import REST_DURATION_S, REST_SEEDS, STABILITY_D, STABILITY_P
 
     grid = (f"P in {{{', '.join(f'{v:g}' for v in STABILITY_P)}}} s^-2 x D in "
             f"{{{', '.join(f'{v:g}' for v in STABILITY_D)}}} s^-1")
@@ -510,7 +510,7 @@ def _check_rest_poses(kind: str, traj) -> None:
     """The poses the motion rests at (start, end, every waypoint) first, as the API does: an
     unreachable end point is reported as unreachable, not as the first sample on the way to
     it that comes too close to a singularity. Raises KinematicsError naming the option."""
-    from estimator_core.kinematics import KinematicsError, inverse_kinematics
+    from estimator_core.model.kinematics import KinematicsError, inverse_kinematics
 
     if kind == "line":
         poses = [("--start", traj.start_point), ("--end", traj.end_point)]
@@ -558,8 +558,8 @@ def _check_plot_path(args: argparse.Namespace) -> Path | None:
 
 
 def _cmd_modes(args: argparse.Namespace) -> int:
-    from estimator_core.analysis import drives_locked_modes
-    from estimator_core.modes import modal_basis
+    from estimator_core.model.analysis import drives_locked_modes
+    from estimator_core.model.modes import modal_basis
 
     n_modes = 6 if args.n_modes is None else args.n_modes
     with _stdout_to_stderr(args.json):
@@ -584,8 +584,8 @@ def _cmd_modes(args: argparse.Namespace) -> int:
 
 
 def _emulator_config(args: argparse.Namespace):
-    from rig_emulator.emulator import EmulatorConfig
-    from rig_emulator.sensors import SensorParameters
+    from rig_emulator.plant.emulator import EmulatorConfig
+    from rig_emulator.plant.sensors import SensorParameters
 
     n_modes = 6 if args.n_modes is None else args.n_modes
     try:
@@ -604,8 +604,8 @@ def _emulator_config(args: argparse.Namespace):
 
 
 def _estimator_params(args: argparse.Namespace):
-    from estimator_core.dae_ukf import DaeUkfParameters
-    from estimator_core.estimator import EstimatorParameters
+    from estimator_core.estimation.dae_ukf import DaeUkfParameters
+    from estimator_core.estimation.estimator import EstimatorParameters
 
     try:
         params = EstimatorParameters(dae=DaeUkfParameters(n_modes=args.estimator_modes,
@@ -619,8 +619,8 @@ def _estimator_params(args: argparse.Namespace):
 
 
 def _controller_params(args: argparse.Namespace, mode: str):
-    from estimator_core.controller import ControllerParameters
-    from estimator_core.filters import CompensatorParameters
+    from estimator_core.control.controller import ControllerParameters
+    from estimator_core.control.filters import CompensatorParameters
 
     overrides: dict[str, Any] = {"compensation": not args.no_compensation,
                                  "feedthrough": args.feedthrough,
@@ -657,8 +657,8 @@ _CLOSED_LOOP_KEYS = ("tracking_rms_mm", "settling_time_s", "residual_mm", "corre
 
 
 def _closed_loop_result(trajectory, config, params, ctrl, mode, args):
-    from rig_emulator.closedloop import ClosedLoopConfig, simulate_closed_loop
-    from server.evaluation import evaluate_closed_loop
+    from rig_emulator.loop.closedloop import ClosedLoopConfig, simulate_closed_loop
+    from server.studies.evaluation import evaluate_closed_loop
 
     cfg = ClosedLoopConfig(emulator=config, estimator=params, controller=ctrl, mode=mode,
                            shaper=args.shaper)
@@ -685,8 +685,8 @@ def _reduction(off: float | None, on: float | None) -> float | None:
 
 def record_columns(estimated, run) -> dict[str, np.ndarray]:
     """The ``--record`` CSV's columns, in order: those of the estimated run
-    (``server.evaluation.EstimatedRun``), then the controller's drive corrections of the
-    closed-loop run (``rig_emulator.closedloop.ClosedLoopRun``)."""
+    (``server.studies.evaluation.EstimatedRun``), then the controller's drive corrections of the
+    closed-loop run (``rig_emulator.loop.closedloop.ClosedLoopRun``)."""
     cols = estimated.record_columns()
     n = len(cols["t"])
     cols["s1_corr"] = run.corr[:n, 0, 0]
@@ -695,7 +695,7 @@ def record_columns(estimated, run) -> dict[str, np.ndarray]:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from rig_emulator.openloop import write_csv
+    from rig_emulator.loop.openloop import write_csv
 
     trajectory, traj_echo = _trajectory_from_args(args)
     config, config_echo = _emulator_config(args)
@@ -708,9 +708,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     ctrl, ctrl_echo = _controller_params(args, mode)
     if args.shaper != "none":
         try:
-            from estimator_core.modes import modal_basis
-            from estimator_core.shaping import model_shaper, shaped
-            from estimator_core.trajectories import feedforward
+            from estimator_core.model.modes import modal_basis
+            from estimator_core.motion.shaping import model_shaper, shaped
+            from estimator_core.motion.trajectories import feedforward
 
             basis = modal_basis(config.rig, params.dae.family, params.dae.n_modes)
             feedforward(config.rig, shaped(trajectory, model_shaper(
@@ -738,11 +738,11 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             write_csv(record, record_columns(estimated, run))
         if plot is not None:
             if compare:
-                from server.plots import plot_controller_comparison
+                from server.studies.plots import plot_controller_comparison
 
                 plot_controller_comparison(off_run, run, plot)
             else:
-                from server.plots import plot_estimation
+                from server.studies.plots import plot_estimation
 
                 plot_estimation(estimated, plot)
     result["trajectory"] = traj_echo
@@ -771,9 +771,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _cmd_stability_map(args: argparse.Namespace) -> int:
-    from estimator_core.controller import ControllerParameters
-    from estimator_core.trajectories import default_line
-    from rig_emulator.closedloop import ClosedLoopConfig, stability_map
+    from estimator_core.control.controller import ControllerParameters
+    from estimator_core.motion.trajectories import default_line
+    from rig_emulator.loop.closedloop import ClosedLoopConfig, stability_map
 
     if args.settle_hold < 4.0:
         _fail(args, f"--settle-hold must be >= 4 s to judge the decay, got {args.settle_hold}")
@@ -800,7 +800,7 @@ def _cmd_stability_map(args: argparse.Namespace) -> int:
 
 
 def _cmd_compare_models(args: argparse.Namespace) -> int:
-    from rig_emulator.openloop import compare_models
+    from rig_emulator.loop.openloop import compare_models
 
     trajectory, traj_echo = _trajectory_from_args(args)
     with _stdout_to_stderr(args.json):
@@ -816,7 +816,7 @@ def _cmd_compare_models(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from rig_emulator.bench import DEFAULT_BATCHES, run_benchmarks
+    from server.studies.bench import DEFAULT_BATCHES, run_benchmarks
 
     repeats = DEFAULT_BATCHES if args.repeats is None else args.repeats
     with _stdout_to_stderr(args.json):
@@ -831,7 +831,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _figure_groups(text: str) -> tuple[str, ...]:
-    from server.figures import parse_groups
+    from server.studies.figures import parse_groups
 
     try:
         return parse_groups(text)
@@ -840,7 +840,7 @@ def _figure_groups(text: str) -> tuple[str, ...]:
 
 
 def _cmd_figures(args: argparse.Namespace) -> int:
-    from server import figures
+    from server.studies import figures
 
     def progress(message: str) -> None:
         print(f"figures: {message}", file=sys.stderr, flush=True)

@@ -2,7 +2,7 @@
 module per role: core, pacing, client, process; the messages and the statistics record's
 layout are in server/protocol.py). This re-exports the names it had."""
 
-from estimator_core.trajectories import HoldTrajectory  # noqa: F401 (re-exported)
+from estimator_core.motion.trajectories import HoldTrajectory  # noqa: F401 (re-exported)
 from server.loop import *  # noqa: F403
 from server.loop import __all__ as _loop_all
 

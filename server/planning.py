@@ -20,16 +20,16 @@ from typing import Any
 
 import numpy as np
 
-from estimator_core.kinematics import KinematicsError, inverse_kinematics
-from estimator_core.params import HOME_POSE, ParameterError
-from estimator_core.shaping import SHAPER_KINDS
-from estimator_core.trajectories import (
+from estimator_core.model.kinematics import KinematicsError, inverse_kinematics
+from estimator_core.motion.shaping import SHAPER_KINDS
+from estimator_core.motion.trajectories import (
     MIN_SEGMENT_LENGTH,
     CircleTrajectory,
     LineTrajectory,
     PointToPointTrajectory,
     TrajectoryError,
 )
+from estimator_core.params import HOME_POSE, ParameterError
 
 POSE_TOLERANCE_M = 1e-4  # a trajectory must start within 0.1 mm of the tail pose
 MAX_MOTION_S = 300.0  # longest accepted trajectory (holds and shaper tail included)
@@ -90,7 +90,7 @@ class PoseConflict(Exception):
 @dataclass(frozen=True, eq=False)
 class PlannedMotion:
     """One request, planned: its parts (an approach, then the motion; or the motion alone) as
-    :class:`rig_emulator.closedloop.TrajectoryPlan` s, committed back to back by the loop."""
+    :class:`rig_emulator.loop.closedloop.TrajectoryPlan` s, committed back to back by the loop."""
 
     parts: tuple  # TrajectoryPlan, ...
     kind: str  # "line" | "circle" | "p2p" | "home"
@@ -155,8 +155,8 @@ class TrajectoryPlanner:
     process, so the shaped commands and planned responses are the ones the loop would make)."""
 
     def __init__(self, config=None):
-        from estimator_core.estimator import Estimator
-        from rig_emulator.closedloop import ClosedLoopConfig
+        from estimator_core.estimation.estimator import Estimator
+        from rig_emulator.loop.closedloop import ClosedLoopConfig
 
         self.config = ClosedLoopConfig() if config is None else config
         self.rig = self.config.emulator.rig
@@ -222,7 +222,7 @@ class TrajectoryPlanner:
         return kind, traj
 
     def _plan_one(self, traj, shaper: str, what: str = "trajectory"):
-        from rig_emulator.closedloop import plan_trajectory
+        from rig_emulator.loop.closedloop import plan_trajectory
 
         if traj.total_duration > MAX_MOTION_S:
             raise TrajectoryRejected(f"the {what} lasts {traj.total_duration:g} s; at most "

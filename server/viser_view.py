@@ -5,7 +5,7 @@ estimated / true end-effector markers with bounded trails.
 Runs in the web server process (the parent), never in the real-time loop: a daemon thread
 reads the newest telemetry rows through ``client.reader(start="now")`` (a
 :class:`server.loop.LoopClient`, or anything with that ``reader`` method), computes the
-link shapes with :mod:`estimator_core.link_shape` and updates the viser scene nodes at
+link shapes with :mod:`estimator_core.model.link_shape` and updates the viser scene nodes at
 ``rate_hz`` (25 Hz by default). The mode-shape bases are built once, from the loop's config:
 the truth's ``modal_basis(emulator.truth_rig, emulator.family, emulator.n_modes)`` and the
 estimator's ``modal_basis(emulator.rig, estimator.dae.family, estimator.dae.n_modes)``.
@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from estimator_core.link_shape import (
+from estimator_core.model.link_shape import (
     LinkSampling,
     link_sampling,
     long_link_points,
@@ -207,7 +207,7 @@ class ViserView:
     """The live 3D view (see the module docstring).
 
     ``client``: has ``reader(start="now") -> RingReader`` (a LoopClient). ``config``: the
-    loop's :class:`rig_emulator.closedloop.ClosedLoopConfig` (only its ``emulator`` and
+    loop's :class:`rig_emulator.loop.closedloop.ClosedLoopConfig` (only its ``emulator`` and
     ``estimator.dae`` fields are read). ``host``/``port``: where viser listens (``port=0``: any
     free port). ``rate_hz``: scene updates per second, in [1, 60]. ``trail_s``: seconds of rig
     time each end-effector trail keeps (0: no trails), sampled at ``trail_hz``.
@@ -260,7 +260,7 @@ class ViserView:
         self._show_truth0 = bool(show_truth)
         self._show_trails0 = bool(show_trails)
 
-        from estimator_core.modes import modal_basis
+        from estimator_core.model.modes import modal_basis
 
         emu = config.emulator
         dae = config.estimator.dae

@@ -82,7 +82,7 @@ def _dumps(obj: Any) -> str:
 
 def _controller_modes() -> list[str]:
     try:
-        from estimator_core.controller import CONTROLLER_MODES
+        from estimator_core.control.controller import CONTROLLER_MODES
     except Exception:  # pragma: no cover - the dashboard then shows codes
         return []
     return list(CONTROLLER_MODES)

@@ -108,10 +108,10 @@ def pytest_runtest_setup(item):
 def default_line_open_loop():
     """The paper's default line open loop: default emulator, seed 0 -- ``simulate_open_loop(
     default_line(), EmulatorConfig(), default_rng(0))``, the run ``flexrig bench`` uses
-    (``rig_emulator.bench.default_line_run``, the same object). Shared: a test copies what it
+    (``server.studies.bench.default_line_run``, the same object). Shared: a test copies what it
     changes. (Its arrays stay writable: numba types a read-only array differently, and the
     kernels would be compiled again for it.)"""
-    from rig_emulator.bench import default_line_run
+    from server.studies.bench import default_line_run
 
     return default_line_run()
 
@@ -134,8 +134,8 @@ def ring():
 def _compile_estimator() -> None:
     import numpy as np
 
-    from estimator_core.estimator import Estimator
-    from estimator_core.kinematics import inverse_kinematics
+    from estimator_core.estimation.estimator import Estimator
+    from estimator_core.model.kinematics import inverse_kinematics
     from estimator_core.params import HOME_POSE, RigParameters
 
     rig = RigParameters()
@@ -148,9 +148,9 @@ def _compile_estimator() -> None:
 def _compile_emulator() -> None:
     import numpy as np
 
-    from estimator_core.trajectories import default_line, feedforward
-    from rig_emulator.emulator import EmulatorConfig, RigEmulator
-    from rig_emulator.openloop import feedforward_commands
+    from estimator_core.motion.trajectories import default_line, feedforward
+    from rig_emulator.loop.openloop import feedforward_commands
+    from rig_emulator.plant.emulator import EmulatorConfig, RigEmulator
 
     config = EmulatorConfig()
     emu = RigEmulator(config, np.random.default_rng(0))
@@ -160,10 +160,10 @@ def _compile_emulator() -> None:
 def _compile_closed_loop() -> None:
     import numpy as np
 
-    from estimator_core.controller import ControllerParameters
+    from estimator_core.control.controller import ControllerParameters
+    from estimator_core.motion.trajectories import default_line
     from estimator_core.params import HOME_POSE
-    from estimator_core.trajectories import default_line
-    from rig_emulator.closedloop import ClosedLoop, ClosedLoopConfig
+    from rig_emulator.loop.closedloop import ClosedLoop, ClosedLoopConfig
 
     mode = "paper+damping"
     config = ClosedLoopConfig(controller=ControllerParameters.for_mode(mode), mode=mode)

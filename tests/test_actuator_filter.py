@@ -8,15 +8,15 @@ import scipy.linalg as sla
 from filterpy.kalman import KalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
 from scipy.integrate import quad_vec
 
-from estimator_core.actuator_filter import (
+from estimator_core.estimation.actuator_filter import (
     ActuatorFilterParameters,
     ActuatorFilters,
     actuator_model,
     make_actuator_work,
     singer_ukf_step,
 )
+from estimator_core.estimation.ukf import merwe_weights
 from estimator_core.params import ParameterError
-from estimator_core.ukf import merwe_weights
 
 P = ActuatorFilterParameters()
 

@@ -483,7 +483,7 @@ def test_gain_not_finite_is_422(api):
 def test_gains_outside_the_box_need_allow_unstable_and_show_a_warning(api):
     """Issue 10: the paper's own D 20 self-excites here, so it lies outside the validated box;
     it stays reachable with an explicit opt-in, which is an event and a warning."""
-    from estimator_core.controller import D_BOUNDS, P_BOUNDS
+    from estimator_core.control.controller import D_BOUNDS, P_BOUNDS
 
     before = snapshot(api)
     bad = {"P": P_BOUNDS[1] + 5.0, "D": D_BOUNDS[1] + 5.0}
@@ -509,7 +509,7 @@ def test_gains_outside_the_box_need_allow_unstable_and_show_a_warning(api):
 
 
 def test_a_gain_update_with_several_bad_fields_lists_each_with_what_is_allowed(api):
-    from estimator_core.controller import K_BOUNDS, P_BOUNDS, RETURN_BOUNDS_HZ
+    from estimator_core.control.controller import K_BOUNDS, P_BOUNDS, RETURN_BOUNDS_HZ
     from server.api_models import CORNER_BOUNDS_HZ
 
     def box(bounds):

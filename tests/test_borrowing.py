@@ -21,24 +21,24 @@ import sys
 
 import pytest
 
+from estimator_core._jit import kernel_sources
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-PACKAGES = ("estimator_core", "rig_emulator")
 
 
 def _kernels() -> dict[str, tuple[str, ast.FunctionDef, bool]]:
-    """name -> (module, definition, is a borrowing entry point) of every njit kernel."""
+    """name -> (module, definition, is a borrowing entry point) of every njit kernel, in every
+    module the numba cache key covers (subpackages included)."""
     found = {}
-    for pkg in PACKAGES:
-        for path in sorted((ROOT / pkg).glob("*.py")):
-            tree = ast.parse(path.read_text())
-            for node in tree.body:
-                if not isinstance(node, ast.FunctionDef):
-                    continue
-                decos = [ast.unparse(d) for d in node.decorator_list]
-                if any("njit" in d for d in decos):
-                    assert node.name not in found, f"kernel name {node.name} is not unique"
-                    found[node.name] = (f"{pkg}.{path.stem}", node,
-                                        any("njit_borrowing" in d for d in decos))
+    for path in kernel_sources():
+        module = ".".join(path.relative_to(ROOT).with_suffix("").parts)
+        for node in ast.parse(path.read_text()).body:
+            if not isinstance(node, ast.FunctionDef):
+                continue
+            decos = [ast.unparse(d) for d in node.decorator_list]
+            if any("njit" in d for d in decos):
+                assert node.name not in found, f"kernel name {node.name} is not unique"
+                found[node.name] = (module, node, any("njit_borrowing" in d for d in decos))
     return found
 
 
@@ -74,22 +74,22 @@ _PROBE = """
 import importlib, json, sys
 import numpy as np
 from numba import types
-from estimator_core.estimator import Estimator
-from rig_emulator.bench import default_line_run, estimator_parameters
+from estimator_core.estimation.estimator import Estimator
+from server.studies.bench import default_line_run, estimator_parameters
 
 run = default_line_run()  # compiles the emulator's entry point
 est = Estimator(run.config.rig, estimator_parameters(1))
 est.reset(run.s_meas[0])
 assert np.isfinite(est.run(run.s_meas[1:50], run.kappa_meas[1:50]).ee).all()
-from estimator_core.controller import ControllerParameters
-from estimator_core.trajectories import default_line
-from rig_emulator.closedloop import ClosedLoop, ClosedLoopConfig
+from estimator_core.control.controller import ControllerParameters
+from estimator_core.motion.trajectories import default_line
+from rig_emulator.loop.closedloop import ClosedLoop, ClosedLoopConfig
 loop = ClosedLoop(ClosedLoopConfig(mode="paper+damping", controller=ControllerParameters(
     feedthrough="table")), np.random.default_rng(0), (0.40, 0.80))
 loop.start(default_line())
 e, s, c, p_des, v_des = loop.advance(100)  # compiles the closed-loop entry point
 assert np.isfinite(e.ee).all()
-from estimator_core.controller import controller_run_into
+from estimator_core.control.controller import controller_run_into
 controller_run_into(loop._kp, loop.state, s.ee, s.ee_vel, p_des, v_des,
                     np.ascontiguousarray(s.drives[:, :, 0]), c.xi_dot, np.zeros((100, 2)),
                     c.cmd, np.empty((100, 3, 2)), np.empty(100, dtype=np.int64))

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from estimator_core.controller import D_BOUNDS, K_BOUNDS
+from estimator_core.control.controller import D_BOUNDS, K_BOUNDS
 from server.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
@@ -266,7 +266,7 @@ def test_bench_json_positive(capsys):
 
 
 def test_bench_emulator_function():
-    from rig_emulator.bench import bench_emulator
+    from server.studies.bench import bench_emulator
 
     r = bench_emulator(1, batches=300, batch=40, warmup=1)  # cycles past the end of the line
     assert r["us_per_step"] > 0 and r["steps"] == 12000
@@ -285,7 +285,7 @@ def test_json_stdout_not_polluted_by_library_output(capfd, monkeypatch):
     """Whatever is printed while computing (Python or C level) goes to stderr under --json."""
     import os
 
-    import server.evaluation as evaluation  # the simulate command's own reference
+    import server.studies.evaluation as evaluation  # the simulate command's own reference
 
     original = evaluation.evaluate_closed_loop
 
@@ -393,7 +393,7 @@ def test_controller_off_is_the_open_loop_run(capsys):
 def test_gains_help_names_the_controllers_bounds(capsys, monkeypatch):
     """The --gains help is derived from P_BOUNDS, D_BOUNDS (and the modes' defaults), never
     copied: changed bounds show in the help."""
-    from estimator_core import controller
+    from estimator_core.control import controller
 
     p_box = (controller.P_BOUNDS[0] - 0.75, controller.P_BOUNDS[1] + 0.25)
     d_box = (controller.D_BOUNDS[0] - 0.5, controller.D_BOUNDS[1] + 0.125)
@@ -421,7 +421,7 @@ def test_real_time_factor_counts_the_whole_run_with_its_settling_hold(capsys):
 
 def test_plot_has_equal_axes_paths_and_the_fig_4b_curvature_panel(capsys, tmp_path,
                                                                  monkeypatch):
-    import server.plots as plots
+    import server.studies.plots as plots
 
     figures = []
     original = plots.estimation_figure

@@ -13,17 +13,17 @@ import types
 import numpy as np
 import pytest
 
-from estimator_core.controller import ControllerParameters
+from estimator_core.control.controller import ControllerParameters
+from estimator_core.motion.trajectories import default_line, feedforward
 from estimator_core.params import RigParameters
-from estimator_core.trajectories import default_line, feedforward
-from rig_emulator.closedloop import (
+from rig_emulator.loop.closedloop import (
     GROWTH_TOLERANCE,
     ClosedLoopConfig,
     post_motion_growth,
     simulate_closed_loop,
 )
-from rig_emulator.emulator import EmulatorConfig
-from rig_emulator.openloop import held_commands
+from rig_emulator.loop.openloop import held_commands
+from rig_emulator.plant.emulator import EmulatorConfig
 
 RIG = RigParameters()
 LINE = default_line()
@@ -203,7 +203,7 @@ def test_corrections_inside_the_limits_in_all_runs():
 def test_without_compensation_the_paper_loop_is_unstable():
     """The paper: the end-effector PD 'destabilizes the system' without G_c. Confirmed on the
     emulator at the paper's gains (and stable with G_c, by the same criterion)."""
-    from rig_emulator.closedloop import is_stable
+    from rig_emulator.loop.closedloop import is_stable
 
     runs = {}
     for compensation in (True, False):

@@ -13,8 +13,7 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from estimator_core import model
-from estimator_core.controller import (
+from estimator_core.control.controller import (
     CONTROLLER_MODES,
     D_BOUNDS,
     FLAG_NONFINITE,
@@ -32,20 +31,21 @@ from estimator_core.controller import (
     nearest_table_entry,
     rigid_feedthrough_into,
 )
-from estimator_core.estimator import Estimator, EstimatorOutput, rest_configuration
-from estimator_core.filters import HighPassParameters, model_compensator
-from estimator_core.kinematics import (
+from estimator_core.control.filters import HighPassParameters, model_compensator
+from estimator_core.estimation.estimator import Estimator, EstimatorOutput, rest_configuration
+from estimator_core.model import dynamics as model
+from estimator_core.model.kinematics import (
     COND_MAX,
     KinematicsError,
     feedthrough_matrix,
     feedthrough_table,
     inverse_kinematics,
 )
-from estimator_core.modes import modal_basis
+from estimator_core.model.modes import modal_basis
+from estimator_core.motion.trajectories import default_line
 from estimator_core.params import HOME_POSE, ParameterError, RigParameters
-from estimator_core.trajectories import default_line
-from rig_emulator.closedloop import ClosedLoop, ClosedLoopConfig, first_mode_input_influence
-from rig_emulator.emulator import EmulatorConfig, RigEmulator, Truth
+from rig_emulator.loop.closedloop import ClosedLoop, ClosedLoopConfig, first_mode_input_influence
+from rig_emulator.plant.emulator import EmulatorConfig, RigEmulator, Truth
 
 RIG = RigParameters()
 T = RIG.T

@@ -236,7 +236,7 @@ def _slider_agrees(page, key: str) -> bool:
 
 
 def test_a_rejected_gain_update_shows_each_error_at_its_field(page, server):
-    from estimator_core.controller import K_BOUNDS, P_BOUNDS
+    from estimator_core.control.controller import K_BOUNDS, P_BOUNDS
     from server.api_models import CORNER_BOUNDS_HZ
 
     base, _ = server
@@ -296,7 +296,7 @@ def test_a_rejected_gain_update_shows_each_error_at_its_field(page, server):
 
 
 def test_the_controller_warning_is_shown_near_the_gains(page, server):
-    from estimator_core.controller import D_BOUNDS
+    from estimator_core.control.controller import D_BOUNDS
 
     base, _ = server
     before = _get(base + "/api/gains")[1]

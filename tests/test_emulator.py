@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 from scipy.optimize import curve_fit
 
-from estimator_core import model
-from estimator_core.analysis import drives_locked_modes
-from estimator_core.modes import modal_basis
+from estimator_core.model import dynamics as model
+from estimator_core.model.analysis import drives_locked_modes
+from estimator_core.model.modes import modal_basis
+from estimator_core.motion.trajectories import default_line, feedforward
 from estimator_core.params import ParameterError, RigParameters
-from estimator_core.trajectories import default_line, feedforward
-from rig_emulator.emulator import EmulatorConfig, RigEmulator, rest_command
-from rig_emulator.openloop import feedforward_commands, simulate_open_loop
-from rig_emulator.sensors import SensorNoise, SensorParameters, sensor_sample
+from rig_emulator.loop.openloop import feedforward_commands, simulate_open_loop
+from rig_emulator.plant.emulator import EmulatorConfig, RigEmulator, rest_command
+from rig_emulator.plant.sensors import SensorNoise, SensorParameters, sensor_sample
 
 UNDAMPED = RigParameters(zeta_1=0.0)
 CLEAN = SensorParameters.clean()

@@ -7,16 +7,16 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from estimator_core.dae_ukf import DaeUkfParameters, make_work, transport_covariance
-from estimator_core.estimator import Estimator, EstimatorParameters
-from estimator_core.kinematics import rigid_angles
-from estimator_core.model import tangent_basis
-from estimator_core.modes import modal_basis
+from estimator_core.estimation.dae_ukf import DaeUkfParameters, make_work, transport_covariance
+from estimator_core.estimation.estimator import Estimator, EstimatorParameters
+from estimator_core.model.dynamics import tangent_basis
+from estimator_core.model.kinematics import rigid_angles
+from estimator_core.model.modes import modal_basis
+from estimator_core.motion.trajectories import default_line
 from estimator_core.params import ParameterError, RigParameters
-from estimator_core.trajectories import default_line
-from rig_emulator.emulator import EmulatorConfig
-from rig_emulator.openloop import simulate_open_loop
-from server.evaluation import estimate_run
+from rig_emulator.loop.openloop import simulate_open_loop
+from rig_emulator.plant.emulator import EmulatorConfig
+from server.studies.evaluation import estimate_run
 
 RIG = RigParameters()
 SEEDS = range(10)

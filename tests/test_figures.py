@@ -5,7 +5,7 @@ were not regenerated) and when the generated sections of README.md and docs/*.md
 the file; and it keeps a one-seed version of each group's check: the cheapest representative
 of the group, computed by the same function the group uses and compared with the pinned value
 under the pinned tolerance, by the same comparison as ``flexrig figures --check``
-(``server.figures.compare_figures``). The issues' bounds stay asserted in the other modules.
+(``server.studies.figures.compare_figures``). The issues' bounds stay asserted in the other modules.
 """
 
 from __future__ import annotations
@@ -14,9 +14,9 @@ import math
 
 import pytest
 
-from server import figure_groups as G
-from server import figures as F
-from server.figure_render import MARKER, RENDERERS, render_text
+from server.studies import figure_groups as G
+from server.studies import figures as F
+from server.studies.figure_render import MARKER, RENDERERS, render_text
 
 KINDS = {"relative", "band", "magnitude", "exact", "timing", "reported"}
 
@@ -72,7 +72,7 @@ def test_documents_are_rendered_from_the_figures(pinned):
         assert not skipped, f"{path.name}: sections not rendered: {skipped}"
         assert new == text, (f"{path.name}'s generated sections differ from docs/figures.json: "
                              "`flexrig figures --render` renders them (edit the renderers in "
-                             "server/figure_render.py, not the document, to change their "
+                             "server/studies/figure_render.py, not the document, to change their "
                              "layout)")
     assert set(names) == set(RENDERERS), ("the documents' markers and the renderers differ: "
                                           f"unused {sorted(set(RENDERERS) - set(names))}, "
@@ -225,7 +225,7 @@ def test_filterpy_during_the_motion(pinned):
 def test_at_rest_seed_0(pinned):
     """One box point of each mode at rest on seed 0 (60 s, ``rest_check`` itself): within the
     pinned figure and still within 0.5 mm (the group pins every point and seeds 0-4)."""
-    from rig_emulator.closedloop import ClosedLoopConfig, gain_box_points, rest_check
+    from rig_emulator.loop.closedloop import ClosedLoopConfig, gain_box_points, rest_check
 
     _need(pinned, "at-rest")
     rec = G.Recorder("at-rest")

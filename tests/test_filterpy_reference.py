@@ -8,9 +8,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from estimator_core.dae_ukf import DaeUkfParameters
-from estimator_core.estimator import Estimator, EstimatorParameters
-from estimator_core.filterpy_reference import FilterpyEstimator
+from estimator_core.estimation.dae_ukf import DaeUkfParameters
+from estimator_core.estimation.estimator import Estimator, EstimatorParameters
+from estimator_core.estimation.filterpy_reference import FilterpyEstimator
 
 SAMPLES = 2000  # of the default line's 10000 (the bench runs the whole line)
 TOL_M = 1e-6
@@ -148,7 +148,7 @@ def test_same_estimate_with_missing_readings_and_outliers(line_run):
 
 
 def test_bench_functions_run():
-    from rig_emulator.bench import BENCH_PARTS, bench_estimator, bench_filterpy_reference
+    from server.studies.bench import BENCH_PARTS, bench_estimator, bench_filterpy_reference
 
     assert {"emulator1", "emulator6", "estimator1", "estimator6"} <= set(BENCH_PARTS)
     r = bench_estimator(1, batches=3, batch=40, warmup=1)

@@ -20,7 +20,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from estimator_core._jit import njit_borrowing
-from estimator_core.filters import (
+from estimator_core.control.filters import (
     CompensatorParameters,
     HighPassParameters,
     biquad_reset_to_dc,
@@ -158,7 +158,7 @@ def test_from_mode_round_trip():
 
 
 def test_model_compensator_reproduces_the_papers_mode():
-    from estimator_core.modes import modal_basis
+    from estimator_core.model.modes import modal_basis
 
     p = model_compensator(modal_basis(RigParameters(), "pinned", 1))
     assert p.omega1_sq == pytest.approx(246.1, rel=0.01)

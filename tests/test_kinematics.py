@@ -7,8 +7,8 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from estimator_core import kinematics as kin
-from estimator_core.kinematics import (
+from estimator_core.model import kinematics as kin
+from estimator_core.model.kinematics import (
     KinematicsError,
     ee_velocity_rigid,
     feedthrough_matrix,
@@ -18,8 +18,8 @@ from estimator_core.kinematics import (
     inverse_kinematics_derivatives,
     rigid_angles,
 )
+from estimator_core.motion.trajectories import CircleTrajectory, default_line
 from estimator_core.params import HOME_POSE, RigParameters
-from estimator_core.trajectories import CircleTrajectory, default_line
 
 RIG = RigParameters()
 HOME_S = np.array([0.0, -0.10])

@@ -1,4 +1,4 @@
-"""The drawing kernel estimator_core.link_shape against the model (ee_position) and the
+"""The drawing kernel estimator_core.model.link_shape against the model (ee_position) and the
 emulator's closed configurations."""
 
 from __future__ import annotations
@@ -6,15 +6,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from estimator_core.link_shape import (
+from estimator_core.model.dynamics import constraints, ee_position
+from estimator_core.model.link_shape import (
     joint_point,
     link_sampling,
     long_link_points,
     short_link_points,
     sled_points,
 )
-from estimator_core.model import constraints, ee_position
-from estimator_core.modes import modal_basis
+from estimator_core.model.modes import modal_basis
 from estimator_core.params import HOME_POSE, RigParameters
 
 RIG = RigParameters()
@@ -86,7 +86,7 @@ def test_sampling_contains_the_joint():
 
 
 def closed_state(family, n_modes, rng, deform):
-    from rig_emulator.emulator import EmulatorConfig, RigEmulator
+    from rig_emulator.plant.emulator import EmulatorConfig, RigEmulator
 
     emu = RigEmulator(EmulatorConfig(n_modes=n_modes, family=family), rng, ee_start=HOME_POSE)
     tr = emu.truth()

@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from estimator_core import _setup_cache, modes
-from estimator_core.modes import compute_modal_basis, modal_basis
+from estimator_core import _setup_cache
+from estimator_core.model import modes
+from estimator_core.model.modes import compute_modal_basis, modal_basis
 from estimator_core.params import RigParameters
 
 RIG = RigParameters()

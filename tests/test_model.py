@@ -7,10 +7,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from estimator_core import model
-from estimator_core.analysis import drives_locked_modes, rest_state, static_tip_load
-from estimator_core.kinematics import KinematicsError, rigid_angles
-from estimator_core.modes import modal_basis
+from estimator_core.model import dynamics as model
+from estimator_core.model.analysis import drives_locked_modes, rest_state, static_tip_load
+from estimator_core.model.kinematics import KinematicsError, rigid_angles
+from estimator_core.model.modes import modal_basis
 from estimator_core.params import ParameterError, RigParameters
 
 REFERENCE_HZ = np.array([2.489, 16.155, 37.759, 60.986, 116.99, 141.66])

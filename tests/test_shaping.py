@@ -10,23 +10,23 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import signal
 
-from estimator_core.kinematics import inverse_kinematics
-from estimator_core.modes import modal_basis
-from estimator_core.params import HOME_POSE, ParameterError, RigParameters
-from estimator_core.shaping import (
+from estimator_core.model.kinematics import inverse_kinematics
+from estimator_core.model.modes import modal_basis
+from estimator_core.motion.shaping import (
     SHAPER_KINDS,
     ShapedTrajectory,
     Shaper,
     model_shaper,
     shaped,
 )
-from estimator_core.trajectories import (
+from estimator_core.motion.trajectories import (
     CircleTrajectory,
     PointToPointTrajectory,
     default_line,
     feedforward,
     rest_to_rest,
 )
+from estimator_core.params import HOME_POSE, ParameterError, RigParameters
 
 RIG = RigParameters()
 F1, ZETA1 = 2.489, 0.0073  # first bending mode of the reference rig (test oscillator)

@@ -14,10 +14,10 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from estimator_core.controller import D_BOUNDS, K_BOUNDS, P_BOUNDS, ControllerParameters
+from estimator_core.control.controller import D_BOUNDS, K_BOUNDS, P_BOUNDS, ControllerParameters
+from estimator_core.motion.trajectories import default_line
 from estimator_core.params import ParameterError
-from estimator_core.trajectories import default_line
-from rig_emulator.closedloop import (
+from rig_emulator.loop.closedloop import (
     GROWTH_TOLERANCE,
     REST_BAND,
     ClosedLoopConfig,

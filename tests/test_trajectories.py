@@ -8,9 +8,8 @@ import re
 import numpy as np
 import pytest
 
-from estimator_core.kinematics import inverse_kinematics
-from estimator_core.params import HOME_POSE, RigParameters
-from estimator_core.trajectories import (
+from estimator_core.model.kinematics import inverse_kinematics
+from estimator_core.motion.trajectories import (
     CircleTrajectory,
     Feedforward,
     LineTrajectory,
@@ -22,6 +21,7 @@ from estimator_core.trajectories import (
     rest_to_rest,
     validate_trajectory,
 )
+from estimator_core.params import HOME_POSE, RigParameters
 
 RIG = RigParameters()
 CIRCLE = CircleTrajectory(center=(0.45, 0.72), radius=0.05, duration=2.0)

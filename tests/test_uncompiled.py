@@ -13,12 +13,12 @@ import numpy as np
 SCRIPT = r"""
 import sys
 import numpy as np
-from estimator_core import model
-from estimator_core.modes import modal_basis
+from estimator_core.model import dynamics as model
+from estimator_core.model.modes import modal_basis
 from estimator_core.params import RigParameters
-from estimator_core.trajectories import default_line, feedforward
-from rig_emulator.emulator import EmulatorConfig, RigEmulator
-from rig_emulator.openloop import feedforward_commands
+from estimator_core.motion.trajectories import default_line, feedforward
+from rig_emulator.plant.emulator import EmulatorConfig, RigEmulator
+from rig_emulator.loop.openloop import feedforward_commands
 
 out = {}
 rig = RigParameters()
@@ -38,8 +38,8 @@ for family, n in (("pinned", 2), ("clamped", 3)):
     out[key + "_f"] = model.force_vector(q, qd, c)
     out[key + "_C"] = model.constraint_jacobian(q, c)
     out[key + "_qdd"] = model.accelerations_prescribed(q, qd, np.array([1.0, -2.0]), c)[0]
-from estimator_core.dae_ukf import DaeUkfParameters
-from estimator_core.estimator import Estimator, EstimatorParameters
+from estimator_core.estimation.dae_ukf import DaeUkfParameters
+from estimator_core.estimation.estimator import Estimator, EstimatorParameters
 for n in (1, 2):
     est = Estimator(rig, EstimatorParameters(dae=DaeUkfParameters(n_modes=n)))
     est.reset(meas.s[0])
@@ -47,12 +47,12 @@ for n in (1, 2):
     out[f"est{n}_ee"] = batch.ee
     out[f"est{n}_cov"] = batch.ee_cov
     out[f"est{n}_kappa"] = batch.kappa
-from estimator_core.controller import ControllerParameters
-from rig_emulator.closedloop import ClosedLoop, ClosedLoopConfig
+from estimator_core.control.controller import ControllerParameters
+from rig_emulator.loop.closedloop import ClosedLoop, ClosedLoopConfig
 for mode, feed in (("paper+damping", "exact"), ("paper", "table")):
     loop = ClosedLoop(ClosedLoopConfig(mode=mode, controller=ControllerParameters.for_mode(
         mode, feedthrough=feed)), np.random.default_rng(3), (0.40, 0.80))
-    from estimator_core.trajectories import LineTrajectory
+    from estimator_core.motion.trajectories import LineTrajectory
     loop.start(LineTrajectory(start=(0.40, 0.80), end=(0.55, 0.70), duration=0.5,
                               hold_before=0.0))
     loop.advance(60)

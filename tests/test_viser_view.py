@@ -25,12 +25,12 @@ import viser
 import zstandard
 from _support import wait_for as _wait_for
 
-from estimator_core.dae_ukf import DaeUkfParameters
-from estimator_core.estimator import EstimatorParameters
-from estimator_core.link_shape import link_sampling, long_link_points, short_link_points
-from estimator_core.modes import modal_basis
-from rig_emulator.closedloop import ClosedLoopConfig
-from rig_emulator.emulator import EmulatorConfig
+from estimator_core.estimation.dae_ukf import DaeUkfParameters
+from estimator_core.estimation.estimator import EstimatorParameters
+from estimator_core.model.link_shape import link_sampling, long_link_points, short_link_points
+from estimator_core.model.modes import modal_basis
+from rig_emulator.loop.closedloop import ClosedLoopConfig
+from rig_emulator.plant.emulator import EmulatorConfig
 from server import viser_view
 from server.ports import bind_socket
 from server.settings import SettingsError

@@ -2,7 +2,7 @@
 
 The web server (uvicorn + viser) shares one GIL among its threads; a request handler or a
 plot update holding it for a few milliseconds would make an in-process loop miss deadlines.
-So the :class:`~rig_emulator.closedloop.ClosedLoop` runs in a child process that only steps,
+So the :class:`~rig_emulator.loop.closedloop.ClosedLoop` runs in a child process that only steps,
 paces, applies commands and publishes:
 
 * telemetry, one row per sample, into a :class:`server.telemetry.TelemetryRing`;

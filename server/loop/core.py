@@ -13,8 +13,8 @@ refuses switching it on again until ``clear_fault``; saturated samples (flag 1) 
 An exception in the loop step halts stepping (``halted``) but the process keeps its heartbeat
 and keeps answering commands; nothing crashes the process short of a kill.
 
-The hold trajectory the core rests on is :class:`estimator_core.trajectories.HoldTrajectory`;
-the smooth stop is planned by :meth:`rig_emulator.closedloop.ClosedLoop.plan_stop`.
+The hold trajectory the core rests on is :class:`estimator_core.motion.trajectories.HoldTrajectory`;
+the smooth stop is planned by :meth:`rig_emulator.loop.closedloop.ClosedLoop.plan_stop`.
 """
 
 from __future__ import annotations
@@ -27,9 +27,9 @@ import traceback
 
 import numpy as np
 
-from estimator_core.controller import CONTROLLER_MODES, FLAG_NONFINITE, FLAG_SATURATED
+from estimator_core.control.controller import CONTROLLER_MODES, FLAG_NONFINITE, FLAG_SATURATED
+from estimator_core.motion.trajectories import HoldTrajectory
 from estimator_core.params import HOME_POSE, ParameterError
-from estimator_core.trajectories import HoldTrajectory
 from server.protocol import (
     QUERIES,
     STOP_DURATION_S,
@@ -69,7 +69,7 @@ from server.telemetry import (
 )
 
 BATCH = 40  # samples per batch
-FLAG_FAULT = 8  # = rig_emulator.closedloop.FLAG_FAULT (to be defined once)
+FLAG_FAULT = 8  # = rig_emulator.loop.closedloop.FLAG_FAULT (to be defined once)
 FAULT_BITS = FLAG_NONFINITE | FLAG_FAULT | FLAG_SATURATED  # clamped commands latch a fault
 
 
@@ -98,7 +98,7 @@ class LoopCore:
     def __init__(self, config=None, seed: int = 0, ee_start: tuple[float, float] = HOME_POSE,
                  writer: RingWriter | None = None, batch: int = BATCH,
                  controller_mode: str | None = None):
-        from rig_emulator.closedloop import ClosedLoop, ClosedLoopConfig  # numba lives here
+        from rig_emulator.loop.closedloop import ClosedLoop, ClosedLoopConfig  # numba lives here
 
         config = ClosedLoopConfig() if config is None else config
         self.config = config
@@ -404,7 +404,7 @@ class LoopCore:
         duration = STOP_DURATION_S if cmd.duration is None else cmd.duration
         if not isinstance(duration, (int, float)) or isinstance(duration, bool):
             raise TypeError(f"duration must be a number of seconds, got {duration!r}")
-        from rig_emulator.closedloop import STOP_MAX_S, STOP_MIN_S
+        from rig_emulator.loop.closedloop import STOP_MAX_S, STOP_MIN_S
 
         if not (math.isfinite(duration) and STOP_MIN_S <= duration <= STOP_MAX_S):
             raise ValueError(f"stop duration must be in [{STOP_MIN_S:g}, {STOP_MAX_S:g}] s, "

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from estimator_core.controller import CONTROLLER_MODES
+from estimator_core.control.controller import CONTROLLER_MODES
 from estimator_core.params import HOME_POSE
 from server.loop.core import BATCH, LoopCore, checked_start_mode
 from server.protocol import (

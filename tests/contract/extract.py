@@ -379,9 +379,9 @@ def record_csv_contract() -> dict[str, Any]:
     import numpy as np
 
     from estimator_core.params import RigParameters
-    from rig_emulator.openloop import OpenLoopRun
+    from rig_emulator.loop.openloop import OpenLoopRun
     from server.cli import record_columns
-    from server.evaluation import EstimatedRun
+    from server.studies.evaluation import EstimatedRun
 
     n, gauges = 2, len(RigParameters().gauge_positions)  # samples 0..n-1; the filters' 1..n-1
 

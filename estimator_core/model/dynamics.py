@@ -5,7 +5,8 @@ constraints with inputs u = s''. Floating frame of reference for the long link: 
 r = P_1 + l e_1 + w e_2 with w = phi(l)^T q_e, e_1 = (cos alpha_1, sin alpha_1),
 e_2 = (-sin alpha_1, cos alpha_1). Geometrically linear elasticity, no gravity (horizontal plane).
 
-All kernels take the :class:`~estimator_core.modes.ModelConstants` tuple ``c`` and plain arrays.
+All kernels take the :class:`~estimator_core.model.modes.ModelConstants` tuple ``c`` and plain
+arrays.
 The ``*_into`` / ``*_inplace`` kernels write into the arrays they are given and return no array:
 they run below reference-count-free entry points (:func:`~estimator_core._jit.njit_borrowing`,
 checked by ``tests/test_borrowing.py``); the allocating forms without the suffix are for Python
@@ -16,8 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._jit import njit
-from .linalg import householder_qr_into, solve_linear
+from estimator_core._jit import njit
+from estimator_core.linalg import householder_qr_into, solve_linear
 
 
 @njit

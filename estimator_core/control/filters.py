@@ -25,8 +25,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._jit import njit
-from .params import ParameterError
+from estimator_core._jit import njit
+from estimator_core.params import ParameterError
 
 # ---------------------------------------------------------------------------------------------
 # kernels
@@ -241,7 +241,9 @@ def model_compensator(basis, *, omega_f_sq: float = 1000.0, two_zeta_f_omega_f: 
                       prewarp: bool = True) -> CompensatorParameters:
     """G_c from the model's first drives-locked bending mode at the home pose (for the
     reference rig: w1^2 = 244.6 s^-2, 2 z1 w1 = 0.2283 s^-1, cf. 246.1 and 0.228 in (19))."""
-    from .analysis import drives_locked_modes  # the model stack only where it is needed
+    from estimator_core.model.analysis import (
+        drives_locked_modes,  # the model stack only where it is needed
+    )
 
     modes = drives_locked_modes(basis)
     return CompensatorParameters.from_mode(float(modes.frequencies_hz[0]),

@@ -11,10 +11,10 @@ from typing import NamedTuple
 import numpy as np
 import scipy.linalg as sla
 
-from .kinematics import inverse_kinematics, rigid_angles
-from .model import constraint_jacobian, ee_position, mass_matrix
-from .modes import ModalBasis
-from .params import HOME_POSE
+from estimator_core.model.dynamics import constraint_jacobian, ee_position, mass_matrix
+from estimator_core.model.kinematics import inverse_kinematics, rigid_angles
+from estimator_core.model.modes import ModalBasis
+from estimator_core.params import HOME_POSE
 
 
 class LockedModes(NamedTuple):

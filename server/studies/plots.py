@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from server.evaluation import MIDDLE_GAUGE, EstimatedRun
+from server.studies.evaluation import MIDDLE_GAUGE, EstimatedRun
 
 
 def plot_estimation(estimated: EstimatedRun, path: str | Path) -> Path:
@@ -74,7 +74,7 @@ def estimation_figure(estimated: EstimatedRun):
 def plot_controller_comparison(off, on, path: str | Path, window_s: float = 6.0) -> Path:
     """The paper's Fig. 7 analogue: end-effector tracking error norm (true and estimated) with
     the controller off and on, the corrections s_c, and the paths (desired, off, on).
-    ``off``/``on`` are ``rig_emulator.closedloop.ClosedLoopRun``s of the same trajectory."""
+    ``off``/``on`` are ``rig_emulator.loop.closedloop.ClosedLoopRun``s of the same trajectory."""
     import matplotlib
 
     matplotlib.use("Agg")

@@ -15,9 +15,8 @@ from typing import NamedTuple
 import numpy as np
 
 from estimator_core._jit import njit, njit_borrowing
-from estimator_core.analysis import locked_matrices, rest_state
-from estimator_core.kinematics import inverse_kinematics, rigid_angles
-from estimator_core.model import (
+from estimator_core.model.analysis import locked_matrices, rest_state
+from estimator_core.model.dynamics import (
     close_constraints,
     constraints,
     curvature,
@@ -29,11 +28,16 @@ from estimator_core.model import (
     mechanical_energy,
     tangent_basis,
 )
-from estimator_core.modes import MAX_MODES, MODE_FAMILIES, ModalBasis, modal_basis
+from estimator_core.model.kinematics import inverse_kinematics, rigid_angles
+from estimator_core.model.modes import MAX_MODES, MODE_FAMILIES, ModalBasis, modal_basis
 from estimator_core.params import HOME_POSE, ParameterError, RigParameters
-
-from .kernels import IDEAL, SERVO, make_workspace, rk4_step
-from .sensors import SensorNoise, SensorParameters, sensor_sample, sensor_sample_into
+from rig_emulator.plant.kernels import IDEAL, SERVO, make_workspace, rk4_step
+from rig_emulator.plant.sensors import (
+    SensorNoise,
+    SensorParameters,
+    sensor_sample,
+    sensor_sample_into,
+)
 
 DRIVE_MODES = ("servo", "ideal")
 
@@ -201,7 +205,7 @@ def emulate_batch_into(x, cmds, normals, uniforms, offset, out_left, out_val, se
                        n_sub, drive_mode, drive, c, newton_iter, tol, w, Q, QD, S, SD, SDD, F,
                        EE, EEV, K, W, R, SM, KM):
     """Integrate and measure len(cmds) samples; x is advanced in place, w is the
-    :func:`~rig_emulator.kernels.make_workspace` scratch, the outputs (the fields of
+    :func:`~rig_emulator.plant.kernels.make_workspace` scratch, the outputs (the fields of
     :class:`EmulatorBatch`, preallocated) receive the state after each sample. Allocation-free
     and without reference counting. Returns the count of unconverged closures."""
     bad = 0

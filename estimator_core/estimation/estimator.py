@@ -12,18 +12,29 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._jit import njit, njit_borrowing
-from .actuator_filter import (
+from estimator_core._jit import njit, njit_borrowing
+from estimator_core.estimation.actuator_filter import (
     ActuatorFilterParameters,
     actuator_filters_step,
     actuator_model,
     make_actuator_work,
 )
-from .dae_ukf import DaeUkfParameters, dae_ukf_step, ee_estimate_into, make_tuning, make_work
-from .kinematics import rigid_angles
-from .model import close_constraints, curvature_into, tangent_basis, tangent_basis_into
-from .modes import ModalBasis, modal_basis
-from .params import ParameterError, RigParameters
+from estimator_core.estimation.dae_ukf import (
+    DaeUkfParameters,
+    dae_ukf_step,
+    ee_estimate_into,
+    make_tuning,
+    make_work,
+)
+from estimator_core.model.dynamics import (
+    close_constraints,
+    curvature_into,
+    tangent_basis,
+    tangent_basis_into,
+)
+from estimator_core.model.kinematics import rigid_angles
+from estimator_core.model.modes import ModalBasis, modal_basis
+from estimator_core.params import ParameterError, RigParameters
 
 
 @dataclass(frozen=True)

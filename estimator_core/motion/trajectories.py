@@ -7,7 +7,7 @@ references s_d, s_d', s_d'' on the sample grid t_k = k T and checks the drive li
 
 A trajectory is a sequence of motion ``segments`` (start time, duration); within segment i a
 scalar profile (p, p', p'') from ``_profile`` is mapped to the EE position, velocity and
-acceleration by ``_geometry(i, p, p', p'')``.  Input shaping (:mod:`estimator_core.shaping`)
+acceleration by ``_geometry(i, p, p', p'')``.  Input shaping (:mod:`estimator_core.motion.shaping`)
 replaces only the profile and reuses the geometry.
 """
 
@@ -20,7 +20,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from estimator_core.kinematics import KinematicsError, inverse_kinematics_derivatives
+from estimator_core.model.kinematics import KinematicsError, inverse_kinematics_derivatives
 from estimator_core.params import RigParameters
 
 Array = NDArray[np.float64]

@@ -12,9 +12,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._jit import njit
-from .linalg import symmetric_eigen_inplace
-from .params import ParameterError
+from estimator_core._jit import njit
+from estimator_core.linalg import symmetric_eigen_inplace
+from estimator_core.params import ParameterError
 
 
 class SigmaWeights(NamedTuple):

@@ -16,10 +16,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .analysis import drives_locked_modes
-from .modes import ModalBasis
-from .params import HOME_POSE, ParameterError
-from .trajectories import Array, Trajectory, _Timed
+from estimator_core.model.analysis import drives_locked_modes
+from estimator_core.model.modes import ModalBasis
+from estimator_core.motion.trajectories import Array, Trajectory, _Timed
+from estimator_core.params import HOME_POSE, ParameterError
 
 SHAPER_KINDS: tuple[str, ...] = ("none", "zv", "zvd")
 
@@ -112,8 +112,8 @@ class ShapedTrajectory(_Timed):
 
     def __post_init__(self) -> None:
         if not isinstance(self.base, _Timed):
-            raise TypeError(f"shaped() needs a trajectory from estimator_core.trajectories, got "
-                            f"{type(self.base).__name__}")
+            raise TypeError("shaped() needs a trajectory from estimator_core.motion.trajectories, "
+                            f"got {type(self.base).__name__}")
         if not isinstance(self.shaper, Shaper):
             raise TypeError(f"shaped() needs a Shaper, got {type(self.shaper).__name__}")
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .params import RigParameters
+from estimator_core.params import RigParameters
 
 
 def element_stiffness(EI: float, h: float) -> np.ndarray:

@@ -13,10 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from estimator_core.trajectories import Feedforward, Trajectory, feedforward
-
-from .emulator import EmulatorConfig, RigEmulator
-from .sensors import SensorParameters
+from estimator_core.motion.trajectories import Feedforward, Trajectory, feedforward
+from rig_emulator.plant.emulator import EmulatorConfig, RigEmulator
+from rig_emulator.plant.sensors import SensorParameters
 
 
 @dataclass(frozen=True, eq=False)
@@ -158,7 +157,7 @@ def compare_models(trajectory: Trajectory, config: EmulatorConfig | None = None,
     lo = simulate_open_loop(trajectory, replace(base, n_modes=low_modes), rng)
     hi = simulate_open_loop(trajectory, replace(base, n_modes=high_modes), rng)
     dev = np.linalg.norm(hi.ee_true - lo.ee_true, axis=1)
-    from estimator_core.modes import modal_basis
+    from estimator_core.model.modes import modal_basis
 
     basis = modal_basis(base.truth_rig, "pinned", high_modes)
     higher = hi.q[:, 2 + low_modes:] @ basis.constants.C_kappa[:, low_modes:].T

@@ -22,9 +22,9 @@ from typing import Literal, NamedTuple
 import numpy as np
 import scipy.linalg as sla
 
-from . import _setup_cache
-from .beam_fe import BeamModel
-from .params import ParameterError, RigParameters
+from estimator_core import _setup_cache
+from estimator_core.model.beam_fe import BeamModel
+from estimator_core.params import ParameterError, RigParameters
 
 ModeFamily = Literal["pinned", "clamped"]
 MODE_FAMILIES: tuple[str, ...] = ("pinned", "clamped")
@@ -145,7 +145,7 @@ def _check(family: str, n_modes) -> int:
 
 
 # the modules whose code computes a basis: the disk cache's directory is keyed by their hash
-_SOURCES = ("modes.py", "beam_fe.py", "params.py")
+_SOURCES = ("model/modes.py", "model/beam_fe.py", "params.py")
 _MEMO: OrderedDict[tuple, ModalBasis] = OrderedDict()
 _MEMO_SIZE = 32  # configurations kept in a process (~50 kB each, the beams shared)
 _MEMO_LOCK = threading.Lock()  # a second thread asking for the same config waits for it

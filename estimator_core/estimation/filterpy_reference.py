@@ -1,6 +1,7 @@
 """A filterpy build of the estimator (Fig. 2), written the way a filterpy user would script it.
 
-The same algorithm as :mod:`estimator_core.estimator` / :mod:`estimator_core.dae_ukf`, but every
+The same algorithm as :mod:`estimator_core.estimation.estimator` /
+:mod:`estimator_core.estimation.dae_ukf`, but every
 filter is a ``filterpy.kalman.UnscentedKalmanFilter`` with ``MerweScaledSigmaPoints`` and plain
 numpy ``fx``/``hx`` functions around the project's model kernels (``mass_matrix``,
 ``force_vector``, ``input_matrix``, ``constraint_velocity_terms``, ``tangent_basis``,
@@ -8,11 +9,11 @@ numpy ``fx``/``hx`` functions around the project's model kernels (``mass_matrix`
 compiled kernels (same end-effector estimate within 1e-6 m over the default line) and the
 baseline of the ``speedup_vs_filterpy`` benchmark. It is not used by the server.
 
-Per sample k (the order of :func:`estimator_core.estimator.estimator_step`):
+Per sample k (the order of :func:`estimator_core.estimation.estimator.estimator_step`):
 
 1. Actuator filters: one UKF per drive, ``fx = F @ x``, ``hx = x[:1]``, Singer Q and encoder R
-   of :func:`estimator_core.actuator_filter.actuator_model`; ``predict``, then ``update`` with
-   the encoder reading (skipped when it is NaN).
+   of :func:`estimator_core.estimation.actuator_filter.actuator_model`; ``predict``, then
+   ``update`` with the encoder reading (skipped when it is NaN).
 2. DAE UKF in the local coordinates z = [xi, xi', b] about the closed estimate x_hat of step
    k-1: Q_c, J_c, R_c = tangent_basis(q_hat); P carried into the new basis by
    T = blockdiag(J_new^T J_old, J_new^T J_old, I); ``ukf.x = [0, b]``, ``ukf.P = T P T^T``;
@@ -27,10 +28,10 @@ from __future__ import annotations
 import numpy as np
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter, unscented_transform
 
-from .actuator_filter import actuator_model
-from .dae_ukf import DaeUkfParameters
-from .estimator import EstimatorParameters, rest_configuration
-from .model import (
+from estimator_core.estimation.actuator_filter import actuator_model
+from estimator_core.estimation.dae_ukf import DaeUkfParameters
+from estimator_core.estimation.estimator import EstimatorParameters, rest_configuration
+from estimator_core.model.dynamics import (
     close_constraints,
     constraint_velocity_terms,
     ee_position,
@@ -39,8 +40,8 @@ from .model import (
     mass_matrix,
     tangent_basis,
 )
-from .modes import ModalBasis, modal_basis
-from .params import ParameterError, RigParameters
+from estimator_core.model.modes import ModalBasis, modal_basis
+from estimator_core.params import ParameterError, RigParameters
 
 
 def _actuator_ukf(params: EstimatorParameters) -> UnscentedKalmanFilter:
@@ -63,7 +64,7 @@ def _actuator_ukf(params: EstimatorParameters) -> UnscentedKalmanFilter:
 
 
 class FilterpyEstimator:
-    """The estimator of :class:`estimator_core.estimator.Estimator` on filterpy's UKF.
+    """The estimator of :class:`estimator_core.estimation.estimator.Estimator` on filterpy's UKF.
 
     ``reset(s_meas0)`` starts from the same state as ``Estimator.reset``; ``step(s_meas,
     kappa_meas)`` returns the end-effector position estimate (2,).

@@ -1,5 +1,5 @@
 """The measurements behind ``flexrig figures`` (pure computation: nothing here formats text or
-touches a file). See :mod:`server.figures` for the command, the file and the comparison.
+touches a file). See :mod:`server.studies.figures` for the command, the file and the comparison.
 
 One function per group (:data:`GROUPS`: ``_group_<name>``) runs the measurements through the
 project's public functions (``modal_basis``/``drives_locked_modes``, ``simulate_open_loop``/
@@ -150,8 +150,8 @@ class HookPending(RuntimeError):
 def model_modes(out: Recorder) -> None:
     """The linear figures: modes, damping, the G_c constants, the static C_kappa check (the
     cheap part of the model group, also the one-seed test's)."""
-    from estimator_core.analysis import drives_locked_modes, rest_state, static_tip_load
-    from estimator_core.modes import modal_basis
+    from estimator_core.model.analysis import drives_locked_modes, rest_state, static_tip_load
+    from estimator_core.model.modes import modal_basis
     from estimator_core.params import RigParameters
 
     rig = RigParameters()
@@ -179,13 +179,13 @@ def model_modes(out: Recorder) -> None:
 def _group_model(out: Recorder) -> None:
     from scipy.optimize import curve_fit
 
-    from estimator_core import model
-    from estimator_core.analysis import drives_locked_modes
+    from estimator_core.model import dynamics as model
+    from estimator_core.model.analysis import drives_locked_modes
+    from estimator_core.motion.trajectories import default_line
     from estimator_core.params import RigParameters
-    from estimator_core.trajectories import default_line
-    from rig_emulator.emulator import EmulatorConfig, RigEmulator, rest_command
-    from rig_emulator.openloop import simulate_open_loop
-    from rig_emulator.sensors import SensorParameters
+    from rig_emulator.loop.openloop import simulate_open_loop
+    from rig_emulator.plant.emulator import EmulatorConfig, RigEmulator, rest_command
+    from rig_emulator.plant.sensors import SensorParameters
 
     model_modes(out)
     out.note("modes done; energy with drives locked")
@@ -260,11 +260,11 @@ def _group_model(out: Recorder) -> None:
 
 
 def _group_fig3(out: Recorder) -> None:
-    from estimator_core.analysis import ee_jacobian, locked_matrices, rest_state
-    from estimator_core.modes import modal_basis
+    from estimator_core.model.analysis import ee_jacobian, locked_matrices, rest_state
+    from estimator_core.model.modes import modal_basis
+    from estimator_core.motion.trajectories import default_line
     from estimator_core.params import RigParameters
-    from estimator_core.trajectories import default_line
-    from rig_emulator.openloop import compare_models
+    from rig_emulator.loop.openloop import compare_models
 
     cmd = "flexrig compare-models --json"
     r = compare_models(default_line())
@@ -328,8 +328,8 @@ ESTIMATOR_EXTRAS: dict[str, tuple[dict, dict]] = {
 
 
 def emulator_config(**kw):
-    from rig_emulator.emulator import EmulatorConfig
-    from rig_emulator.sensors import SensorParameters
+    from rig_emulator.plant.emulator import EmulatorConfig
+    from rig_emulator.plant.sensors import SensorParameters
 
     kw = dict(kw)
     if "sensors" in kw:
@@ -338,8 +338,8 @@ def emulator_config(**kw):
 
 
 def estimator_params(**kw):
-    from estimator_core.dae_ukf import DaeUkfParameters
-    from estimator_core.estimator import EstimatorParameters
+    from estimator_core.estimation.dae_ukf import DaeUkfParameters
+    from estimator_core.estimation.estimator import EstimatorParameters
 
     return EstimatorParameters(dae=DaeUkfParameters(**kw))
 
@@ -360,9 +360,9 @@ def estimator_metrics(emulator: dict, estimator: dict, seed: int, baselines: boo
                       runs: dict | None = None) -> dict:
     """``flexrig simulate``'s estimator figures of one open-loop run of the default line
     (``runs`` caches the open-loop runs by emulator configuration and seed)."""
-    from estimator_core.trajectories import default_line
-    from rig_emulator.openloop import simulate_open_loop
-    from server.evaluation import estimate_run
+    from estimator_core.motion.trajectories import default_line
+    from rig_emulator.loop.openloop import simulate_open_loop
+    from server.studies.evaluation import estimate_run
 
     key = (tuple(sorted(emulator.items())), seed)
     run = None if runs is None else runs.get(key)
@@ -454,9 +454,9 @@ def _group_estimator(out: Recorder) -> None:
         out.add(f"{name}.seed0.nees_mean", m["nees_mean"], "", CONSISTENCY, command, 0)
     out.note("extras done; higher cantilever modes of a 6-mode clamped truth")
     # modes 5-6 of a 6-mode clamped truth at the gauges (the clamped truth needs n_e = 10)
-    from estimator_core.modes import modal_basis
-    from estimator_core.trajectories import default_line
-    from rig_emulator.openloop import simulate_open_loop
+    from estimator_core.model.modes import modal_basis
+    from estimator_core.motion.trajectories import default_line
+    from rig_emulator.loop.openloop import simulate_open_loop
 
     cfg = emulator_config(family="clamped", n_modes=6)
     run = simulate_open_loop(default_line(), cfg, np.random.default_rng(0))
@@ -471,8 +471,8 @@ def _group_estimator(out: Recorder) -> None:
 
 
 def _group_openloop(out: Recorder) -> None:
-    from estimator_core.trajectories import default_line
-    from rig_emulator.openloop import simulate_open_loop
+    from estimator_core.motion.trajectories import default_line
+    from rig_emulator.loop.openloop import simulate_open_loop
 
     m = simulate_open_loop(default_line(), emulator_config(), np.random.default_rng(0)).metrics()
     cmd = "flexrig simulate --json --settle-hold 0"
@@ -491,7 +491,7 @@ P2P = {"waypoints": ((0.40, 0.80), (0.50, 0.75), (0.45, 0.70)), "duration": 1.5,
 
 
 def trajectory(kind: str):
-    from estimator_core.trajectories import (
+    from estimator_core.motion.trajectories import (
         CircleTrajectory,
         PointToPointTrajectory,
         default_line,
@@ -577,8 +577,8 @@ CONTROLLER_FIGURES = (("tracking_rms_mm", "mm", CTRL_MM), ("settling_time_s", "s
 
 
 def controller_parameters(case: ControllerCase):
-    from estimator_core.controller import ControllerParameters
-    from estimator_core.filters import HighPassParameters
+    from estimator_core.control.controller import ControllerParameters
+    from estimator_core.control.filters import HighPassParameters
 
     ov = dict(case.overrides)
     if "highpass_hz" in ov:
@@ -588,9 +588,9 @@ def controller_parameters(case: ControllerCase):
 
 
 def controller_metrics(case: ControllerCase, seed: int) -> dict:
-    """One closed-loop run (``rig_emulator.closedloop.simulate_closed_loop``): its metrics,
+    """One closed-loop run (``rig_emulator.loop.closedloop.simulate_closed_loop``): its metrics,
     the gains used and the equivalent command."""
-    from rig_emulator.closedloop import ClosedLoopConfig, simulate_closed_loop
+    from rig_emulator.loop.closedloop import ClosedLoopConfig, simulate_closed_loop
 
     params = controller_parameters(case)
     cfg = ClosedLoopConfig(emulator=emulator_config(ee_mass_scale=case.ee_mass_scale),
@@ -646,11 +646,11 @@ def gain_key(P: float, D: float) -> str:
 
 
 def stability_result(mode: str, **kwargs) -> dict:
-    """``rig_emulator.closedloop.stability_map`` of the default line for ``mode``'s documented
+    """``rig_emulator.loop.closedloop.stability_map`` of the default line for ``mode``'s documented
     defaults, as ``flexrig stability-map`` runs it (``kwargs`` go to stability_map)."""
-    from estimator_core.controller import ControllerParameters
-    from estimator_core.trajectories import default_line
-    from rig_emulator.closedloop import ClosedLoopConfig, stability_map
+    from estimator_core.control.controller import ControllerParameters
+    from estimator_core.motion.trajectories import default_line
+    from rig_emulator.loop.closedloop import ClosedLoopConfig, stability_map
 
     cfg = ClosedLoopConfig(controller=ControllerParameters.for_mode(mode), mode=mode)
     kwargs.setdefault("hold", STABILITY_HOLD_S)
@@ -705,10 +705,10 @@ def rest_key(P: float, D: float, K: float) -> str:
 
 def _group_at_rest(out: Recorder) -> None:
     """Issue 10, section 1: each mode on, at rest at home, at the validated box's corners, edge
-    midpoints and centre (``rig_emulator.closedloop.gain_box_points``: (P, D) for `paper` and
+    midpoints and centre (``rig_emulator.loop.closedloop.gain_box_points``: (P, D) for `paper` and
     `paper+damping`, plus K at its bounds for `paper+damping`; K for `damping`), seeds 0-4,
     60 s each; the tip must stay within 0.5 mm (``RestCheck.stable``)."""
-    from rig_emulator.closedloop import ClosedLoopConfig, gain_box_points, rest_check
+    from rig_emulator.loop.closedloop import ClosedLoopConfig, gain_box_points, rest_check
 
     for mode in AT_REST_MODES:
         t0 = time.perf_counter()
@@ -716,7 +716,7 @@ def _group_at_rest(out: Recorder) -> None:
         for params in gain_box_points(mode):
             cfg = ClosedLoopConfig(controller=params, mode=mode)
             key = rest_key(params.P, params.D, params.K)
-            command = (f"rig_emulator.closedloop.rest_check(mode={mode!r}, P={params.P:g}, "
+            command = (f"rig_emulator.loop.closedloop.rest_check(mode={mode!r}, P={params.P:g}, "
                        f"D={params.D:g}, K={params.K:g}, duration_s={AT_REST_S:g})")
             for seed in AT_REST_SEEDS:
                 r = rest_check(cfg, seed, AT_REST_S)
@@ -741,9 +741,9 @@ def filterpy_difference(family: str, n_modes: int, k0: int = 0,
     """Largest end-effector difference [m] between the compiled estimator and its filterpy
     build on the recorded default line (seed 0), from sample k0 (at rest there) over
     ``samples`` samples (None: to the end)."""
-    from estimator_core.estimator import Estimator
-    from estimator_core.filterpy_reference import FilterpyEstimator
-    from rig_emulator.bench import default_line_run
+    from estimator_core.estimation.estimator import Estimator
+    from estimator_core.estimation.filterpy_reference import FilterpyEstimator
+    from server.studies.bench import default_line_run
 
     run = default_line_run()
     n = run.s_meas.shape[0] - 1 - k0 if samples is None else samples
@@ -778,7 +778,7 @@ BENCH_REPEATS = 500
 
 
 def _group_bench(out: Recorder) -> None:
-    from rig_emulator.bench import run_benchmarks
+    from server.studies.bench import run_benchmarks
 
     for i in range(1, BENCH_RUNS + 1):
         # the machine's load beside the timings (they vary with it; the machine is shared)

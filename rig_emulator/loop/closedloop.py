@@ -26,38 +26,37 @@ from typing import NamedTuple
 import numpy as np
 
 from estimator_core._jit import njit, njit_borrowing
-from estimator_core.controller import FLAG_NONFINITE as FLAG_NONF
-from estimator_core.controller import FLAG_SATURATED as FLAG_SAT
-from estimator_core.controller import FLAG_SINGULAR as FLAG_SING
-from estimator_core.controller import (
+from estimator_core.control.controller import FLAG_NONFINITE as FLAG_NONF
+from estimator_core.control.controller import FLAG_SATURATED as FLAG_SAT
+from estimator_core.control.controller import FLAG_SINGULAR as FLAG_SING
+from estimator_core.control.controller import (
     ControllerParameters,
     controller_step,
     kernel_params,
     make_controller_state,
     mode_switches,
 )
-from estimator_core.estimator import (
+from estimator_core.control.filters import first_order_step, model_compensator
+from estimator_core.estimation.estimator import (
     Estimator,
     EstimatorBatch,
     EstimatorParameters,
     allocate_batch,
     estimator_sample_into,
 )
-from estimator_core.filters import first_order_step, model_compensator
-from estimator_core.kinematics import feedthrough_table
-from estimator_core.model import input_matrix_into, mass_matrix_into
-from estimator_core.shaping import SHAPER_KINDS, Shaper, model_shaper, shaped
-from estimator_core.trajectories import Trajectory, feedforward
-
-from .emulator import (
+from estimator_core.model.dynamics import input_matrix_into, mass_matrix_into
+from estimator_core.model.kinematics import feedthrough_table
+from estimator_core.motion.shaping import SHAPER_KINDS, Shaper, model_shaper, shaped
+from estimator_core.motion.trajectories import Trajectory, feedforward
+from rig_emulator.loop.openloop import OpenLoopRun, feedforward_commands, held_commands
+from rig_emulator.plant.emulator import (
     EmulatorBatch,
     EmulatorConfig,
     RigEmulator,
     allocate_emulator_batch,
     emulate_sample_into,
 )
-from .openloop import OpenLoopRun, feedforward_commands, held_commands
-from .sensors import SensorParameters
+from rig_emulator.plant.sensors import SensorParameters
 
 FLAG_FAULT = 8  # a non-finite command was replaced by the feedforward
 
@@ -207,7 +206,7 @@ class TrajectoryPlan:
 
     trajectory: Trajectory
     commanded: Trajectory
-    ff: object  # estimator_core.trajectories.Feedforward
+    ff: object  # estimator_core.motion.trajectories.Feedforward
     table: tuple[np.ndarray, np.ndarray]
     reference: tuple[np.ndarray, np.ndarray, np.ndarray] | None
     shaper: str
@@ -749,8 +748,8 @@ def rest_check(config: ClosedLoopConfig, seed: int, duration_s: float = REST_DUR
     """Start the closed loop at rest at ``pose`` (default: home) with the controller on in
     ``config.mode`` and hold it for ``duration_s`` on sensor seed ``seed``: a self-exciting
     gain point grows from the sensor noise alone (issue 10)."""
+    from estimator_core.motion.trajectories import HoldTrajectory
     from estimator_core.params import HOME_POSE
-    from estimator_core.trajectories import HoldTrajectory
 
     if not (np.isfinite(duration_s) and duration_s > 0):
         raise ValueError(f"duration_s must be finite and > 0, got {duration_s!r}")
@@ -857,7 +856,7 @@ def gain_box_points(mode: str) -> list[ControllerParameters]:
     corners, edge midpoints and centre in (P, D) at the mode's default K for `paper` and
     `paper+damping`, plus K at its bounds at the default (P, D) for `paper+damping`; K at
     its bounds and centre for `damping` (P and D do not act there)."""
-    from estimator_core.controller import D_BOUNDS, K_BOUNDS, P_BOUNDS
+    from estimator_core.control.controller import D_BOUNDS, K_BOUNDS, P_BOUNDS
 
     if mode not in ("paper", "damping", "paper+damping"):
         raise ValueError(f"mode must be paper, damping or paper+damping, got {mode!r}")

@@ -19,9 +19,14 @@ from typing import NamedTuple
 import numpy as np
 import scipy.linalg as sla
 
-from ._jit import njit
-from .params import ParameterError
-from .ukf import merwe_weights, sigma_points_into, unscented_cov_into, unscented_mean_into
+from estimator_core._jit import njit
+from estimator_core.estimation.ukf import (
+    merwe_weights,
+    sigma_points_into,
+    unscented_cov_into,
+    unscented_mean_into,
+)
+from estimator_core.params import ParameterError
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from server.figure_groups import CONTROLLER_HOLD_S, ESTIMATOR_CASES, STABILITY_MODES, gain_key
+from server.studies.figure_groups import (
+    CONTROLLER_HOLD_S,
+    ESTIMATOR_CASES,
+    STABILITY_MODES,
+    gain_key,
+)
 
 # ----------------------------------------------------------------------------- formatting
 

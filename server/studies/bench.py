@@ -10,10 +10,10 @@ The estimator is timed the same way on the recorded measurements (encoder positi
 curvatures) of one open-loop run of the default line (default emulator, seed 0):
 ``Estimator.run`` on 40-sample batches, cycled (the estimator is reset at the run's first sample
 when the measurements run out).  The filterpy build of the same algorithm
-(:mod:`estimator_core.filterpy_reference`) is timed per ``FilterpyEstimator.step`` call over the
-whole line, in the same part as the n_e = 1 estimator, so that ``speedup_vs_filterpy`` is the
-ratio of two medians measured in one run; that part also reports the largest end-effector
-difference between the two over the whole line.
+(:mod:`estimator_core.estimation.filterpy_reference`) is timed per ``FilterpyEstimator.step``
+call over the whole line, in the same part as the n_e = 1 estimator, so that
+``speedup_vs_filterpy`` is the ratio of two medians measured in one run; that part also reports
+the largest end-effector difference between the two over the whole line.
 
 ``run_benchmarks`` assembles the ``flexrig bench`` dictionary from named parts
 (:data:`BENCH_PARTS`); later components add their own parts there.
@@ -27,14 +27,13 @@ from collections.abc import Callable
 
 import numpy as np
 
-from estimator_core.dae_ukf import DaeUkfParameters
-from estimator_core.estimator import Estimator, EstimatorParameters
-from estimator_core.filterpy_reference import FilterpyEstimator
+from estimator_core.estimation.dae_ukf import DaeUkfParameters
+from estimator_core.estimation.estimator import Estimator, EstimatorParameters
+from estimator_core.estimation.filterpy_reference import FilterpyEstimator
+from estimator_core.motion.trajectories import default_line, feedforward
 from estimator_core.params import RigParameters
-from estimator_core.trajectories import default_line, feedforward
-
-from .emulator import EmulatorConfig, RigEmulator
-from .openloop import OpenLoopRun, feedforward_commands, simulate_open_loop
+from rig_emulator.loop.openloop import OpenLoopRun, feedforward_commands, simulate_open_loop
+from rig_emulator.plant.emulator import EmulatorConfig, RigEmulator
 
 DEFAULT_BATCHES = 500
 DEFAULT_BATCH = 40
@@ -216,9 +215,8 @@ def estimator_part(n_modes: int, with_filterpy: bool = False) -> Callable[[int],
 
 
 def _closed_loop(mode: str = "paper+damping"):
-    from estimator_core.controller import ControllerParameters
-
-    from .closedloop import ClosedLoop, ClosedLoopConfig
+    from estimator_core.control.controller import ControllerParameters
+    from rig_emulator.loop.closedloop import ClosedLoop, ClosedLoopConfig
 
     cfg = ClosedLoopConfig(controller=ControllerParameters.for_mode(mode), mode=mode)
     loop = ClosedLoop(cfg, np.random.default_rng(0), (0.40, 0.80))
@@ -259,7 +257,7 @@ def bench_closed_loop(batches: int = DEFAULT_BATCHES, batch: int = DEFAULT_BATCH
 def bench_controller(batches: int = DEFAULT_BATCHES, batch: int = DEFAULT_BATCH) -> dict:
     """The controller block alone (``controller_run_into``) on the estimates and desired
     motion recorded in one closed-loop run of the default line."""
-    from estimator_core.controller import controller_run_into
+    from estimator_core.control.controller import controller_run_into
 
     batches = _check_count("batches", batches, 1)
     batch = _check_count("batch", batch, 1)

@@ -32,16 +32,16 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._jit import njit, njit_borrowing
-from .filters import (
+from estimator_core._jit import njit, njit_borrowing
+from estimator_core.control.filters import (
     CompensatorParameters,
     HighPassParameters,
     biquad_step,
     compensator_coefficients,
     first_order_step,
 )
-from .kinematics import COND_MAX
-from .params import ParameterError, RigParameters
+from estimator_core.model.kinematics import COND_MAX
+from estimator_core.params import ParameterError, RigParameters
 
 CONTROLLER_MODES = ("off", "paper", "damping", "paper+damping")
 FEEDTHROUGH_SOURCES = ("exact", "table")
@@ -235,7 +235,7 @@ def _highpass_pair(params: ControllerParameters, T: float) -> tuple[np.ndarray, 
 @njit
 def rigid_feedthrough_into(s, x_10, x_20, l_J, l_2, L, D):
     """D_r(s) of (17) (EE acceleration per drive acceleration of the rigid equivalent model,
-    see :func:`estimator_core.kinematics.feedthrough_matrix`) into D (2, 2). Returns its
+    see :func:`estimator_core.model.kinematics.feedthrough_matrix`) into D (2, 2). Returns its
     2-norm condition number (inf where the geometry does not exist)."""
     p1x = x_10 + s[0]
     p2x = x_20 + s[1]
@@ -441,7 +441,7 @@ class ControllerOutput(NamedTuple):
 class Controller:
     """The controller block for step-by-step use from Python (the closed-loop kernel calls
     the same :func:`controller_step`). Its inputs are typed: :meth:`step` takes the
-    estimator's :class:`~estimator_core.estimator.EstimatorOutput` and a
+    estimator's :class:`~estimator_core.estimation.estimator.EstimatorOutput` and a
     :class:`DesiredMotion` and refuses anything else, the emulator's truth included."""
 
     def __init__(self, rig: RigParameters, estimator_constants, params: ControllerParameters,
@@ -463,7 +463,7 @@ class Controller:
         self.kernel.switches[:] = mode_switches(mode, enabled, self.params)
 
     def step(self, estimate, desired: DesiredMotion) -> ControllerOutput:
-        from .estimator import EstimatorOutput  # the block's input type
+        from estimator_core.estimation.estimator import EstimatorOutput  # the block's input type
 
         if not isinstance(estimate, EstimatorOutput):
             raise TypeError("the controller takes the estimator's output (EstimatorOutput), "
@@ -484,7 +484,7 @@ class Controller:
 def first_mode_gamma(q: np.ndarray, c) -> np.ndarray:
     """d q_e1'' / d s'' (2,) of the minimal equations (6) at q (numpy; the closed-loop kernel
     evaluates the same expression with the estimator's expansion-point basis)."""
-    from .model import input_matrix, mass_matrix, tangent_basis
+    from estimator_core.model.dynamics import input_matrix, mass_matrix, tangent_basis
 
     Qc, Jc, Rc = tangent_basis(np.ascontiguousarray(q, dtype=float), c)
     M = mass_matrix(q, c)

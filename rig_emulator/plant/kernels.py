@@ -26,7 +26,7 @@ import numpy as np
 
 from estimator_core._jit import njit
 from estimator_core.linalg import solve_linear_inplace
-from estimator_core.model import (
+from estimator_core.model.dynamics import (
     close_constraints_inplace,
     constraint_jacobian_into,
     constraint_velocity_residual_into,

@@ -3,12 +3,12 @@ and rendered into the documents (README.md and docs/*.md).
 
 Three parts, kept apart:
 
-* computation -- :mod:`server.figure_groups` (one function per group, pure);
+* computation -- :mod:`server.studies.figure_groups` (one function per group, pure);
 * this module -- the file (:func:`load`, :func:`merge`, :func:`write`), its stamp
   (:func:`stamp_hash` of the numerical sources), the comparison of a recomputation with the
   file (:func:`compare`, :func:`compare_figures`, both under
-  :func:`server.figure_groups.within`) and the command (:func:`run`, :func:`print_summary`);
-* rendering -- :mod:`server.figure_render` (the documents' sections between markers).
+  :func:`server.studies.figure_groups.within`) and the command (:func:`run`, :func:`print_summary`);
+* rendering -- :mod:`server.studies.figure_render` (the documents' sections between markers).
 
 ``docs/figures.json``: ``stamp`` (``source_hash`` and what it covers, when, on what), ``groups``
 (per group: the source hash it was computed with, when, wall time, figure count) and
@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from server.figure_groups import (  # noqa: F401  (re-exported for the tests and callers)
+from server.studies.figure_groups import (  # noqa: F401  (re-exported for the tests and callers)
     EXACT,
     GROUPS,
     GroupResult,
@@ -40,16 +40,18 @@ from server.figure_groups import (  # noqa: F401  (re-exported for the tests and
     tolerance_text,
     within,
 )
-from server.figure_render import documents, render_documents
+from server.studies.figure_render import documents, render_documents
 
 ROOT = Path(__file__).resolve().parents[1]
 FIGURES_PATH = ROOT / "docs" / "figures.json"
 README_PATH = ROOT / "README.md"
 # the numerical sources the stamp covers besides every .py file of estimator_core and
-# rig_emulator (the numba cache key): the estimator figures are computed in
-# server/evaluation.py, the runs and the tolerances are defined in server/figure_groups.py
-# (rendering, server/figure_render.py, changes no number and is left out)
-STAMP_EXTRA = ("server/evaluation.py", "server/figure_groups.py")
+# rig_emulator and their subpackages (the numba cache key): the estimator figures are computed
+# in server/studies/evaluation.py, the runs and the tolerances are defined in
+# server/studies/figure_groups.py, the timings in server/studies/bench.py (rendering,
+# server/studies/figure_render.py, changes no number and is left out)
+STAMP_EXTRA = ("server/studies/evaluation.py", "server/studies/figure_groups.py",
+               "server/studies/bench.py")
 
 
 def document_paths() -> list[Path]:
@@ -60,8 +62,9 @@ def document_paths() -> list[Path]:
 
 
 def stamp_hash() -> str:
-    """Hash of the numerical sources: the .py files of estimator_core and rig_emulator (the
-    numba cache key, ``estimator_core._jit.source_hash``) plus :data:`STAMP_EXTRA`."""
+    """Hash of the numerical sources: the .py files of estimator_core and rig_emulator with
+    their subpackages (the numba cache key, ``estimator_core._jit.source_hash``) plus
+    :data:`STAMP_EXTRA`."""
     from estimator_core._jit import source_hash
 
     return source_hash(STAMP_EXTRA)
@@ -94,7 +97,7 @@ def merge(old: dict | None, results: list[GroupResult], stamp: str) -> dict:
                           key=lambda kv: order.get(kv[0].split(".", 1)[0], 99)))
     return {
         "stamp": {"source_hash": stamp,
-                  "sources": ["estimator_core/*.py", "rig_emulator/*.py", *STAMP_EXTRA],
+                  "sources": ["estimator_core/**/*.py", "rig_emulator/**/*.py", *STAMP_EXTRA],
                   "generated": now, "python": platform.python_version(),
                   "numpy": np.__version__, "machine": f"{platform.machine()}, "
                                                       f"{os.cpu_count()} cores"},

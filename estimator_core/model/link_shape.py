@@ -1,7 +1,7 @@
 """Points of the rig's links for drawing: the deformed long link, the short link, the sleds.
 
 Pure kernel (numpy only, no I/O): arrays in, arrays out. Geometry and notation as in
-:mod:`estimator_core.model` (floating frame of reference of the long link), with
+:mod:`estimator_core.model.dynamics` (floating frame of reference of the long link), with
 q = [alpha_1, alpha_2, q_e] (length 2 + n_modes) and s = [s_1, s_2]:
 
 * sled i at P_i = (x_i0 + s_i, 0) on its rail (y = 0);
@@ -14,7 +14,7 @@ q = [alpha_1, alpha_2, q_e] (length 2 + n_modes) and s = [s_1, s_2]:
               l sin alpha_1 + g w(l) cos alpha_1)
 
   where g is the drawing's deformation exaggeration (g = 1: true scale). With g = 1, r(L) is
-  :func:`estimator_core.model.ee_position_into` (the tip model without the estimator's
+  :func:`estimator_core.model.dynamics.ee_position_into` (the tip model without the estimator's
   quasi-static correction of the left-out modes);
 * short (rigid) link from P_2 to P_2 + l_2 (cos alpha_2, sin alpha_2). In a closed
   configuration (loop constraint (1b)) its end is the joint r(l_J) of the long link (g = 1).
@@ -61,7 +61,7 @@ class LinkSampling:
 
 
 def link_sampling(basis, n_points: int = DEFAULT_POINTS) -> LinkSampling:
-    """Sample the long link of ``basis`` (an :class:`estimator_core.modes.ModalBasis`, or
+    """Sample the long link of ``basis`` (an :class:`estimator_core.model.modes.ModalBasis`, or
     anything with ``.rig`` and ``.shape(positions, 0)``) at ``n_points`` equidistant arc
     positions 0..L, plus the joint position l_J when it is not one of them."""
     if isinstance(n_points, bool) or not isinstance(n_points, (int, np.integer)) \

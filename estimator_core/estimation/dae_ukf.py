@@ -31,9 +31,16 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._jit import njit
-from .linalg import invert_into
-from .model import (
+from estimator_core._jit import njit
+from estimator_core.estimation.ukf import (
+    cholesky_into,
+    merwe_weights,
+    sigma_points_into,
+    unscented_cov_into,
+    unscented_mean_into,
+)
+from estimator_core.linalg import invert_into
+from estimator_core.model.dynamics import (
     close_constraints_inplace,
     constraint_velocity_terms_into,
     ee_position_into,
@@ -44,15 +51,8 @@ from .model import (
     mass_matrix_into,
     tangent_basis_into,
 )
-from .modes import MAX_MODES, MODE_FAMILIES
-from .params import ParameterError
-from .ukf import (
-    cholesky_into,
-    merwe_weights,
-    sigma_points_into,
-    unscented_cov_into,
-    unscented_mean_into,
-)
+from estimator_core.model.modes import MAX_MODES, MODE_FAMILIES
+from estimator_core.params import ParameterError
 
 INTEGRATORS = ("euler", "rk4")
 _ONE = np.ones(1, dtype=np.int64)

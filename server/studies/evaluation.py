@@ -16,13 +16,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimator_core.estimator import Estimator, EstimatorBatch, EstimatorParameters
-from estimator_core.kinematics import KinematicsError, forward_kinematics, rigid_angles
-from estimator_core.model import close_constraints, ee_position, tangent_basis
-from estimator_core.modes import modal_basis
-from estimator_core.trajectories import Trajectory
-from rig_emulator.emulator import EmulatorConfig
-from rig_emulator.openloop import OpenLoopRun, simulate_open_loop
+from estimator_core.estimation.estimator import Estimator, EstimatorBatch, EstimatorParameters
+from estimator_core.model.dynamics import close_constraints, ee_position, tangent_basis
+from estimator_core.model.kinematics import KinematicsError, forward_kinematics, rigid_angles
+from estimator_core.model.modes import modal_basis
+from estimator_core.motion.trajectories import Trajectory
+from rig_emulator.loop.openloop import OpenLoopRun, simulate_open_loop
+from rig_emulator.plant.emulator import EmulatorConfig
 
 NEES_WINDOW = (1.0, 2.5)  # s, the NEES average of the acceptance figures
 MIDDLE_GAUGE = 1
@@ -162,7 +162,7 @@ def estimate_run(run: OpenLoopRun, params: EstimatorParameters,
 
 def evaluate_closed_loop(run, params: EstimatorParameters,
                          baselines: bool = True) -> EstimatedRun:
-    """The figures of a closed-loop run (``rig_emulator.closedloop.ClosedLoopRun``): the
+    """The figures of a closed-loop run (``rig_emulator.loop.closedloop.ClosedLoopRun``): the
     in-loop estimates over the trajectory, with the same baselines (re-run on the same
     measurements)."""
     ol = run.open_run
