@@ -1,8 +1,10 @@
 """Request and reply models of the REST API (pydantic; used by server/app.py only).
 
 Requests forbid unknown fields and take finite JSON numbers only (no strings, no booleans for
-numbers); lengths in m, times in s, frequencies in Hz. The bounds of the gains come from
-estimator_core.control.controller, so the API and the loop agree.
+numbers); lengths in m, times in s, frequencies in Hz. The tunable fields (gains, estimator
+tuning) take their descriptions, units and bounds from :mod:`estimator_core.tunables` and are
+checked by its :func:`~estimator_core.tunables.check` (the message the loop and the
+dataclasses give too); ``/api/config`` ``gain_bounds`` is built from the same table.
 """
 
 from __future__ import annotations
@@ -11,18 +13,18 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
-from estimator_core.control.controller import (
+from estimator_core.tunables import (
     CONTROLLER_MODES,
-    D_BOUNDS,
-    EXPLORE_BOUNDS,
-    K_BOUNDS,
-    P_BOUNDS,
-    RETURN_BOUNDS_HZ,
+    CONTROLLER_TUNABLES,
+    ESTIMATOR_NAMES,
+    GAIN_NAMES,
+    SHAPER_KINDS,
+    TUNABLES,
+    check,
 )
-from estimator_core.motion.shaping import SHAPER_KINDS
 
-CORNER_BOUNDS_HZ = (0.0, 2.0)  # high-pass corners (0 = bypass), contract of set_gains
-TRAJECTORY_TYPES = ("line", "circle", "p2p")
+CORNER_BOUNDS_HZ = (CONTROLLER_TUNABLES["gauge_hz"].bounds.lower,
+                    CONTROLLER_TUNABLES["gauge_hz"].bounds.upper)  # high-pass corners
 
 Number = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 PositiveNumber = Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0)]
@@ -33,10 +35,19 @@ ShaperKind = Literal[SHAPER_KINDS]  # type: ignore[valid-type]
 ControllerMode = Literal[CONTROLLER_MODES]  # type: ignore[valid-type]
 
 
-def _bounded(bounds: tuple[float, float], unit: str, what: str) -> Any:
-    lo, hi = bounds
-    return Field(default=None, strict=True, allow_inf_nan=False, ge=lo, le=hi,
-                 description=f"{what}, in [{lo:g}, {hi:g}] {unit}")
+def tunable_field(name: str) -> Any:
+    """The optional request field of a tunable: its description, unit and range from the
+    table (bounds in the schema; the check is :func:`estimator_core.tunables.check`)."""
+    t = TUNABLES[name]
+    text = f"{t.description}, in {t.bounds.text(t.unit)}"
+    if t.unstable_bounds is not None:
+        text = (f"{t.description}, in the validated (stable) box {t.bounds.text(t.unit)}; "
+                f"up to {t.unstable_bounds.upper:g} {t.unit} with allow_unstable")
+    b = t.allowed(allow_unstable=True)  # what a request may carry at all
+    schema = {"exclusiveMinimum" if b.lower_open else "minimum": b.lower,
+              "exclusiveMaximum" if b.upper_open else "maximum": b.upper}
+    return Field(default=None, strict=True, allow_inf_nan=False, description=text,
+                 json_schema_extra=schema)
 
 
 class Request(BaseModel):
@@ -113,46 +124,29 @@ class StopRequest(Request):
 # ----------------------------------------------------------------------------- tuning
 
 
-def _gain_outside_box(bounds: tuple[float, float], unit: str, what: str) -> Any:
-    lo, hi = bounds
-    return Field(default=None, strict=True, allow_inf_nan=False, gt=EXPLORE_BOUNDS[0],
-                 le=EXPLORE_BOUNDS[1],
-                 description=f"{what}, in the validated (stable) box [{lo:g}, {hi:g}] {unit}; "
-                             f"up to {EXPLORE_BOUNDS[1]:g} {unit} with allow_unstable")
-
-
 class GainsUpdate(Request):
     """Any subset of the controller's tunable values; the others keep theirs. P and D outside
     the validated box are refused unless ``allow_unstable`` is true (then logged as an event
     and shown as a warning in the state)."""
 
-    allow_unstable: Flag | None = Field(
+    allow_unstable: Flag | None = Field(  # before the gains: their check reads it
         default=None, description="accept P, D outside the validated (stable) box, up to "
-                                  f"{EXPLORE_BOUNDS[1]:g}; default false")
-    P: float | None = _gain_outside_box(P_BOUNDS, "1/s^2", "PD stiffness gain")
-    D: float | None = _gain_outside_box(D_BOUNDS, "1/s", "PD damping gain")
-    K: float | None = _bounded(K_BOUNDS, "1/s", "modal damping gain")
-    velocity_error_hz: float | None = _bounded(CORNER_BOUNDS_HZ, "Hz",
-                                               "high-pass corner of the velocity error")
-    acceleration_hz: float | None = _bounded(CORNER_BOUNDS_HZ, "Hz",
-                                             "high-pass corner of the acceleration corrections")
-    gauge_hz: float | None = _bounded(CORNER_BOUNDS_HZ, "Hz",
-                                      "high-pass corner of the gauge signals (0 = bypass)")
-    return_frequency_hz: float | None = _bounded(RETURN_BOUNDS_HZ, "Hz",
-                                                 "return-to-zero frequency when switched off")
+                                  f"{TUNABLES['P'].unstable_bounds.upper:g}; default false")
+    P: float | None = tunable_field("P")
+    D: float | None = tunable_field("D")
+    K: float | None = tunable_field("K")
+    velocity_error_hz: float | None = tunable_field("velocity_error_hz")
+    acceleration_hz: float | None = tunable_field("acceleration_hz")
+    gauge_hz: float | None = tunable_field("gauge_hz")
+    return_frequency_hz: float | None = tunable_field("return_frequency_hz")
 
-    @field_validator("P", "D")
+    @field_validator(*GAIN_NAMES)
     @classmethod
-    def _inside_the_box(cls, value: float | None, info: ValidationInfo) -> float | None:
-        if value is None or info.data.get("allow_unstable"):
+    def _checked(cls, value: float | None, info: ValidationInfo) -> float | None:
+        if value is None:
             return value
-        lo, hi = P_BOUNDS if info.field_name == "P" else D_BOUNDS
-        unit = "1/s^2" if info.field_name == "P" else "1/s"
-        if not lo <= value <= hi:
-            raise ValueError(f"{value:g} is outside the validated (stable) box [{lo:g}, "
-                             f"{hi:g}] {unit} (stability map, docs/controller.md); send "
-                             f'"allow_unstable": true to use it anyway')
-        return value
+        return check(info.field_name, value,
+                     allow_unstable=bool(info.data.get("allow_unstable")))
 
 
 class ControllerUpdate(Request):
@@ -163,17 +157,18 @@ class ControllerUpdate(Request):
 
 
 class EstimatorUpdate(Request):
-    """Any subset of the estimator's tuning (all > 0)."""
+    """Any subset of the estimator's tuning."""
 
-    sigma_m: PositiveNumber | None = Field(default=None, description="actuator filters' "
-                                                                     "manoeuvre std, m/s^2")
-    q_position: PositiveNumber | None = Field(default=None, description="process noise of the "
-                                                                        "positions")
-    q_velocity: PositiveNumber | None = Field(default=None, description="process noise of the "
-                                                                        "velocities")
-    q_offset: PositiveNumber | None = Field(default=None, description="random walk of the "
-                                                                      "gauge offsets, (1/m)^2/s")
-    sigma_kappa: PositiveNumber | None = Field(default=None, description="gauge noise std, 1/m")
+    sigma_m: float | None = tunable_field("sigma_m")
+    q_position: float | None = tunable_field("q_position")
+    q_velocity: float | None = tunable_field("q_velocity")
+    q_offset: float | None = tunable_field("q_offset")
+    sigma_kappa: float | None = tunable_field("sigma_kappa")
+
+    @field_validator(*ESTIMATOR_NAMES)
+    @classmethod
+    def _checked(cls, value: float | None, info: ValidationInfo) -> float | None:
+        return value if value is None else check(info.field_name, value)
 
 
 def given_fields(model: BaseModel) -> dict[str, Any]:
@@ -262,21 +257,23 @@ class ConfigReply(Reply):
     sample_rate_hz: float
     loop: LoopConfig
     gain_bounds: dict[str, Any] | None = Field(
-        default=None, description="per tunable gain: [lo, hi] and unit of the validated box; "
-                                  "allow_unstable_max: the limit of P and D with "
-                                  "allow_unstable")
+        default=None, description="per tunable gain: range [lo, hi] of the validated box, "
+                                  "unit, symbol, description; allow_unstable_max: the limit "
+                                  "of P and D with allow_unstable")
 
 
 def gain_bounds() -> dict[str, Any]:
-    """The bounds of every tunable gain, from estimator_core.control.controller (one source)."""
-    return {"P": {"range": list(P_BOUNDS), "unit": "1/s^2"},
-            "D": {"range": list(D_BOUNDS), "unit": "1/s"},
-            "K": {"range": list(K_BOUNDS), "unit": "1/s"},
-            "velocity_error_hz": {"range": list(CORNER_BOUNDS_HZ), "unit": "Hz"},
-            "acceleration_hz": {"range": list(CORNER_BOUNDS_HZ), "unit": "Hz"},
-            "gauge_hz": {"range": list(CORNER_BOUNDS_HZ), "unit": "Hz"},
-            "return_frequency_hz": {"range": list(RETURN_BOUNDS_HZ), "unit": "Hz"},
-            "allow_unstable_max": EXPLORE_BOUNDS[1]}
+    """Per gain of :data:`estimator_core.tunables.CONTROLLER_TUNABLES`: ``range`` [lo, hi] and
+    ``unit`` of the validated box (what the dashboard's fields take), ``symbol`` and
+    ``description``; ``allow_unstable_max``: the limit of P and D with allow_unstable."""
+    bounds: dict[str, Any] = {
+        t.name: {"range": [t.bounds.lower, t.bounds.upper], "unit": t.unit,
+                 "symbol": t.symbol, "description": t.description}
+        for t in CONTROLLER_TUNABLES.values()}
+    bounds["allow_unstable_max"] = max(t.unstable_bounds.upper
+                                       for t in CONTROLLER_TUNABLES.values()
+                                       if t.unstable_bounds is not None)
+    return bounds
 
 
 class ErrorBody(BaseModel):

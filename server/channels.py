@@ -21,8 +21,12 @@ from dataclasses import dataclass
 from typing import Any
 
 #: Version of the WebSocket protocol (the hello's ``protocol``): 2 added ``channel_table`` and
-#: the ``err_est`` field of the ``error`` group to schema 1 (additions only).
+#: the ``err_est`` field of the ``error`` group to schema 1 (additions only). The one version a
+#: client compares; it counts additions, so a client of version n works with any later one.
 PROTOCOL_VERSION = 2
+#: The hello's ``schema``: the first protocol's version number, frozen at 1 and kept only
+#: because clients written against protocol 1 read it (a public field is never removed).
+SCHEMA_VERSION = 1
 
 MAX_DRAWN_MODES = 10  # estimator_core.model.modes.MAX_MODES
 LOOP_MODES: tuple[str, ...] = ("idle", "running", "fault")  # loop_mode_code

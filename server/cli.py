@@ -22,11 +22,10 @@ from typing import Any
 
 import numpy as np
 
-from estimator_core.control.controller import CONTROLLER_MODES, FEEDTHROUGH_SOURCES
 from estimator_core.model.modes import MAX_MODES, MODE_FAMILIES
-from estimator_core.motion.shaping import SHAPER_KINDS
 from estimator_core.motion.trajectories import validate_trajectory
 from estimator_core.params import RigParameters
+from estimator_core.tunables import CONTROLLER_MODES, FEEDTHROUGH_SOURCES, SHAPER_KINDS, TUNABLES
 from server.jsonable import jsonable as _jsonable
 from server.planning import TRAJECTORY_TYPES, TrajectorySpec, trajectory_from_spec
 
@@ -187,20 +186,22 @@ def _xy(point: tuple[float, float]) -> str:
 
 
 def _gains_help() -> str:
-    """``--gains`` help from the controller's own bounds and mode defaults (never copied)."""
-    from estimator_core.control.controller import D_BOUNDS, P_BOUNDS, ControllerParameters
+    """``--gains`` help from the tunables table and the mode defaults (never copied)."""
+    from estimator_core.control.controller import ControllerParameters
 
+    p, d = TUNABLES["P"], TUNABLES["D"]
     paper, both = (ControllerParameters.for_mode(m) for m in ("paper", "paper+damping"))
-    return (f"PD gains in s^-2,s^-1, validated in P in [{P_BOUNDS[0]:g}, {P_BOUNDS[1]:g}] and "
-            f"D in [{D_BOUNDS[0]:g}, {D_BOUNDS[1]:g}] (defaults: paper {paper.P:g},{paper.D:g};"
-            f" paper+damping {both.P:g},{both.D:g})")
+    return (f"PD gains in {p.unit},{d.unit}, validated in P in {p.bounds.text('')} and "
+            f"D in {d.bounds.text('')} (defaults: paper {paper.P:g},{paper.D:g}; "
+            f"paper+damping {both.P:g},{both.D:g})")
 
 
 def _damping_gain_help() -> str:
-    from estimator_core.control.controller import K_BOUNDS, ControllerParameters
+    from estimator_core.control.controller import ControllerParameters
 
-    return (f"modal damping gain K in s^-1, added to 2 zeta_1 omega_1, in [{K_BOUNDS[0]:g}, "
-            f"{K_BOUNDS[1]:g}] (default {ControllerParameters.for_mode('damping').K:g})")
+    k = TUNABLES["K"]
+    return (f"modal damping gain K in {k.unit}, added to 2 zeta_1 omega_1, in "
+            f"{k.bounds.text('')} (default {ControllerParameters.for_mode('damping').K:g})")
 
 
 def _add_json(parser: argparse.ArgumentParser) -> None:
@@ -304,7 +305,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_value(g, "--damping-gain", type=_finite, default=None, metavar="K",
                help=_damping_gain_help())
     g.add_argument("--allow-unstable-gains", action="store_true",
-                   help="accept --gains outside the validated (stable) box, up to 200; the "
+                   help="accept --gains outside the validated (stable) box, up to "
+                        f"{TUNABLES['P'].unstable_bounds.upper:g}; the "
                         "run reports a warning (e.g. the paper's own 5,20 self-excites here)")
     _add_value(g, "--shaper", choices=SHAPER_KINDS, default="none",
                help="input shaping of the feedforward's path parameter: none, zv, zvd")
@@ -441,9 +443,23 @@ def _print_table(rows: dict[str, Any]) -> None:
         print(f"  {key:<{width}}  {_format(value)}")
 
 
+def _json_result(args: argparse.Namespace, result: dict) -> str:
+    """The ``--json`` text of a result, checked against the command's typed schema
+    (:mod:`server.cli_results`): a key the code and the schema disagree on is a bug, raised here
+    rather than printed as a silent change of the public interface."""
+    from server.cli_results import conformance
+
+    plain = _jsonable(result)
+    problems = conformance(args._parser.prog, plain)
+    if problems:
+        raise RuntimeError(f"{args._parser.prog} --json result does not match its schema in "
+                           "server/cli_results.py: " + "; ".join(problems[:5]))
+    return json.dumps(plain, indent=2, allow_nan=False)
+
+
 def _emit(args: argparse.Namespace, result: dict, text: Callable[[dict], None]) -> None:
     if args.json:
-        print(json.dumps(_jsonable(result), indent=2, allow_nan=False))
+        print(_json_result(args, result))
     else:
         text(result)
 
@@ -850,9 +866,8 @@ def _cmd_figures(args: argparse.Namespace) -> int:
     with _stdout_to_stderr(args.json):
         code, summary = figures.run(args.only, args.check, progress, render_only=args.render)
     if args.json:
-        print(json.dumps(_jsonable({k: v for k, v in summary.items()
-                                    if k not in ("text", "timings_text")}), indent=2,
-                         allow_nan=False))
+        print(_json_result(args, {k: v for k, v in summary.items()
+                                  if k not in ("text", "timings_text")}))
     else:
         figures.print_summary(code, summary)
     return code

@@ -21,7 +21,6 @@ from typing import Any
 import numpy as np
 
 from estimator_core.model.kinematics import KinematicsError, inverse_kinematics
-from estimator_core.motion.shaping import SHAPER_KINDS
 from estimator_core.motion.trajectories import (
     MIN_SEGMENT_LENGTH,
     CircleTrajectory,
@@ -30,6 +29,7 @@ from estimator_core.motion.trajectories import (
     TrajectoryError,
 )
 from estimator_core.params import HOME_POSE, ParameterError
+from estimator_core.tunables import SHAPER_KINDS
 
 POSE_TOLERANCE_M = 1e-4  # a trajectory must start within 0.1 mm of the tail pose
 MAX_MOTION_S = 300.0  # longest accepted trajectory (holds and shaper tail included)

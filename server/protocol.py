@@ -37,12 +37,14 @@ JSON at the HTTP edge only: :func:`to_plain` (dataclasses to dicts, tuples to li
 Why plain frozen dataclasses: the messages are pickled through ``multiprocessing`` queues
 (which pickles dataclasses, and the planned motions they carry, as they are), they cost
 nothing to build in the loop between batches, they import no kernels (only the controller's
-mode names, from ``estimator_core.control.controller``; the loop process and the web process both
-import this module), and they cannot be changed after they are sent.
+mode names, from the numba-free ``estimator_core.tunables``; the loop process and the web
+process both import this module), and they cannot be changed after they are sent.
 Validation of the values stays where it is: pydantic at the HTTP edge
 (:mod:`server.api_models`) and the loop's own checks (which also guard the compatibility
-path), so a dataclass here only fixes names and types; msgspec or pydantic models would add a
-second validation layer and a dependency on the loop's side for no gain.
+path), both through :func:`estimator_core.tunables.check`, so a dataclass here only fixes
+names and types; msgspec or pydantic models would add a second validation layer and a
+dependency on the loop's side for no gain. The names of :class:`SetGains` and
+:class:`SetEstimator` are those of the tunables tables (checked by tests/test_tunables.py).
 """
 
 from __future__ import annotations
@@ -53,7 +55,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
-from estimator_core.control.controller import CONTROLLER_MODES
+from estimator_core.tunables import CONTROLLER_MODES
 from server.jsonable import jsonable
 
 LOOP_STATES = ("starting", "warming_up", "running", "stopped", "error")

@@ -43,13 +43,20 @@ import numpy as np
 import orjson
 from starlette.websockets import WebSocket
 
-from server.channels import CHANNELS, INT_CHANNELS, PROTOCOL_VERSION, WS_GROUP_FIELDS, channel_table
+from estimator_core.tunables import CONTROLLER_MODES
+from server.channels import (
+    CHANNELS,
+    INT_CHANNELS,
+    PROTOCOL_VERSION,
+    SCHEMA_VERSION,
+    WS_GROUP_FIELDS,
+    channel_table,
+)
 from server.protocol import Event
 from server.telemetry import LOOP_MODES, SAMPLE_RATE_HZ, TELEMETRY_CHANNELS
 
 log = logging.getLogger("flexrig.ws")
 
-SCHEMA_VERSION = 1
 PATH = "/ws/telemetry"
 FPS_MIN, FPS_MAX, FPS_DEFAULT = 10, 60, 30
 DECIMATE_HZ = 1000.0
@@ -81,10 +88,6 @@ def _dumps(obj: Any) -> str:
 
 
 def _controller_modes() -> list[str]:
-    try:
-        from estimator_core.control.controller import CONTROLLER_MODES
-    except Exception:  # pragma: no cover - the dashboard then shows codes
-        return []
     return list(CONTROLLER_MODES)
 
 

@@ -166,6 +166,12 @@ def test_config_describes_the_server(api):
     assert c["channels"] == list(TELEMETRY_CHANNELS)
     assert c["sample_rate_hz"] == SAMPLE_RATE_HZ
     assert c["loop"]["speed"] == 1.0 and c["loop"]["batch"] > 0 and c["loop"]["period_s"] > 0
+    from estimator_core.tunables import CONTROLLER_TUNABLES  # the dashboard's limits
+
+    for name, t in CONTROLLER_TUNABLES.items():
+        assert c["gain_bounds"][name]["range"] == [t.bounds.lower, t.bounds.upper]
+        assert c["gain_bounds"][name]["unit"] == t.unit
+    assert c["gain_bounds"]["allow_unstable_max"] == CONTROLLER_TUNABLES["P"].unstable_bounds.upper
 
 
 def test_health_reports_a_fresh_heartbeat(api):
@@ -483,10 +489,10 @@ def test_gain_not_finite_is_422(api):
 def test_gains_outside_the_box_need_allow_unstable_and_show_a_warning(api):
     """Issue 10: the paper's own D 20 self-excites here, so it lies outside the validated box;
     it stays reachable with an explicit opt-in, which is an event and a warning."""
-    from estimator_core.control.controller import D_BOUNDS, P_BOUNDS
+    from estimator_core.tunables import box
 
     before = snapshot(api)
-    bad = {"P": P_BOUNDS[1] + 5.0, "D": D_BOUNDS[1] + 5.0}
+    bad = {"P": box("P")[1] + 5.0, "D": box("D")[1] + 5.0}
     error = assert_error(api.put("/api/gains", json=bad), 422, "allow_unstable", "box")
     assert {e["field"] for e in error["errors"]} == {"P", "D"}  # every bad field, not the first
     assert snapshot(api) == before
@@ -509,23 +515,22 @@ def test_gains_outside_the_box_need_allow_unstable_and_show_a_warning(api):
 
 
 def test_a_gain_update_with_several_bad_fields_lists_each_with_what_is_allowed(api):
-    from estimator_core.control.controller import K_BOUNDS, P_BOUNDS, RETURN_BOUNDS_HZ
-    from server.api_models import CORNER_BOUNDS_HZ
+    from estimator_core.tunables import TUNABLES
 
-    def box(bounds):
-        return f"[{bounds[0]:g}, {bounds[1]:g}]"
+    def allowed(name):  # what the message says is allowed, range and unit
+        t = TUNABLES[name]
+        return t.bounds.text(t.unit)
 
     before = snapshot(api)
-    body = {"P": "high", "D": before[1]["D"], "K": K_BOUNDS[1] + 1.0,
-            "gauge_hz": CORNER_BOUNDS_HZ[1] + 1.0,
-            "return_frequency_hz": RETURN_BOUNDS_HZ[0] / 2.0}
+    body = {"P": "high", "D": before[1]["D"], "K": TUNABLES["K"].bounds.upper + 1.0,
+            "gauge_hz": TUNABLES["gauge_hz"].bounds.upper + 1.0,
+            "return_frequency_hz": TUNABLES["return_frequency_hz"].bounds.lower / 2.0}
     error = assert_error(api.put("/api/gains", json=body), 422)
     by_field = {e["field"]: e["message"] for e in error["errors"]}
     assert set(by_field) == {"P", "K", "gauge_hz", "return_frequency_hz"}  # not the valid D
-    assert "number" in by_field["P"] and box(P_BOUNDS) in by_field["P"]
-    assert box(K_BOUNDS) in by_field["K"]
-    assert box(CORNER_BOUNDS_HZ) in by_field["gauge_hz"]
-    assert box(RETURN_BOUNDS_HZ) in by_field["return_frequency_hz"]
+    assert "number" in by_field["P"] and allowed("P") in by_field["P"]
+    for name in ("K", "gauge_hz", "return_frequency_hz"):
+        assert allowed(name) in by_field[name], by_field[name]
     for field, message in by_field.items():
         assert f"{field}: {message}" in error["message"]  # the summary names every one too
         assert "Value error" not in message
@@ -577,7 +582,8 @@ def test_estimator_retune_and_reset(api):
 
 
 @pytest.mark.parametrize("body, words", [
-    ({"sigma_m": -1.0}, ["sigma_m", "greater than 0"]),
+    ({"sigma_m": -1.0}, ["sigma_m", "[0.001, 1000] m/s^2", "got -1.0"]),
+    ({"q_offset": 2.0}, ["q_offset", "[1e-14, 1] (1/m)^2/s"]),
     ({"q_offset": "x"}, ["q_offset"]),
     ({"alpha": 1.0}, ["alpha", "unknown field", "sigma_kappa"]),
     ({}, ["at least one"]),

@@ -391,14 +391,18 @@ def test_controller_off_is_the_open_loop_run(capsys):
 
 
 def test_gains_help_names_the_controllers_bounds(capsys, monkeypatch):
-    """The --gains help is derived from P_BOUNDS, D_BOUNDS (and the modes' defaults), never
+    """The --gains help is derived from the tunables table (and the modes' defaults), never
     copied: changed bounds show in the help."""
+    import dataclasses
+
+    from estimator_core import tunables
     from estimator_core.control import controller
 
     p_box = (controller.P_BOUNDS[0] - 0.75, controller.P_BOUNDS[1] + 0.25)
     d_box = (controller.D_BOUNDS[0] - 0.5, controller.D_BOUNDS[1] + 0.125)
-    monkeypatch.setattr(controller, "P_BOUNDS", p_box)
-    monkeypatch.setattr(controller, "D_BOUNDS", d_box)
+    for name, (lo, hi) in (("P", p_box), ("D", d_box)):
+        monkeypatch.setitem(tunables.TUNABLES, name, dataclasses.replace(
+            tunables.TUNABLES[name], bounds=tunables.Interval(lo, hi)))
     assert main(["simulate", "--help"]) == 0
     out = " ".join(capsys.readouterr().out.split())  # argparse wraps the help
     assert f"P in [{p_box[0]:g}, {p_box[1]:g}] and D in [{d_box[0]:g}, {d_box[1]:g}]" in out

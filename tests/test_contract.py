@@ -10,11 +10,11 @@ deliberate change (or to take in additions) write the snapshot with::
 
     python3 -m tests.contract --update
 
-Not covered yet: the reply fields declared as plain ``dict[str, Any]`` (the trajectory, the
-controller, gains, estimator and loop objects of ``/api/state``, ``gain_bounds``...) are
-recorded as ``object`` -- their typed reply models come with issue 11 section 1 -- and the keys
-of the CLI's ``--json`` results, which are plain dicts, are snapshotted once section 1 gives
-them typed result schemas (never from runs). Nothing here runs a loop, a server or a kernel.
+The keys of the CLI's ``--json`` results come from their typed schemas
+(``server/cli_results.py``, snapshot ``cli_json.json``), which the CLI checks every result
+against before printing it. Reply fields that the HTTP schema declares as plain objects are
+recorded as ``object`` in ``http.json``; their fields are pinned through the loop's typed
+messages (``loop_messages.json``). Nothing here runs a loop, a server or a kernel.
 """
 
 from __future__ import annotations
@@ -235,3 +235,42 @@ def test_a_channel_dropped_from_a_group_or_a_message_field_removed_fails(current
     msgs["LoopStats"]["fields"]["new_counter"] = {"type": "int", "required": True}
     assert [d.where for d in check("loop_messages.json", current["loop_messages.json"], msgs)
             ] == ["loop_messages.json > LoopStats > fields > new_counter"]
+
+
+def test_cli_json_keys_are_pinned_from_the_schemas(current):
+    snapshot = current["cli_json.json"]
+    metrics = snapshot["flexrig simulate"]["SimulateResult"]
+    assert {"ee_est_error_rms_mm", "tracking_rms_mm", "trajectory"} <= set(metrics)
+    assert metrics["trajectory"]["type"] == "object" and "LineEcho" in metrics["trajectory"][
+        "variants"]
+    assert set(snapshot) == {"flexrig modes", "flexrig simulate", "flexrig compare-models",
+                             "flexrig stability-map", "flexrig bench", "flexrig figures"}
+    now = copy.deepcopy(snapshot)
+    del now["flexrig simulate"]["SimulateResult"]["ee_est_error_rms_mm"]
+    now["flexrig bench"]["BenchResult"]["repeats"]["type"] = "number"
+    now["flexrig modes"]["ModesResult"]["extra_key"] = {"required": False, "type": "string"}
+    with pytest.raises(AssertionError) as err:
+        check("cli_json.json", snapshot, now)
+    message = str(err.value)
+    assert "removed: cli_json.json > flexrig simulate > SimulateResult > ee_est_error_rms_mm" \
+        in message
+    assert 'changed: cli_json.json > flexrig bench > BenchResult > repeats > type: ' \
+        '"integer" -> "number"' in message
+    assert "extra_key" not in message  # an addition passes
+
+
+def test_the_cli_refuses_to_print_a_result_its_schema_does_not_hold():
+    import argparse
+
+    from server import cli
+
+    args = argparse.Namespace(_parser=argparse.ArgumentParser(prog="flexrig modes"))
+    good = {"frequencies_hz": [2.49, float("nan")], "damping_ratios": [0.01], "family": "pinned",
+            "n_modes": 1}
+    assert json.loads(cli._json_result(args, good))["frequencies_hz"] == [2.49, None]
+    with pytest.raises(RuntimeError, match="key 'n_modes' missing"):
+        cli._json_result(args, {k: v for k, v in good.items() if k != "n_modes"})
+    with pytest.raises(RuntimeError, match="'mode_count' is not in the schema ModesResult"):
+        cli._json_result(args, good | {"mode_count": 1})
+    with pytest.raises(RuntimeError, match="family: expected string"):
+        cli._json_result(args, good | {"family": 3})

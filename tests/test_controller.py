@@ -14,24 +14,29 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from estimator_core.control.controller import (
-    CONTROLLER_MODES,
-    D_BOUNDS,
-    FLAG_NONFINITE,
-    FLAG_SATURATED,
-    FLAG_SINGULAR,
-    K_BOUNDS,
-    P_BOUNDS,
-    PAPER_GAINS,
     Controller,
     ControllerOutput,
     ControllerParameters,
     DesiredMotion,
+    controller_inputs_finite,
     controller_step,
+    feedthrough_inverse,
     first_mode_gamma,
+    kernel_params,
+    limit_and_integrate,
+    make_controller_state,
+    modal_damping_accelerations,
+    mode_switches,
     nearest_table_entry,
+    pd_demand_into,
+    return_acceleration,
     rigid_feedthrough_into,
 )
-from estimator_core.control.filters import HighPassParameters, model_compensator
+from estimator_core.control.filters import (
+    CompensatorParameters,
+    HighPassParameters,
+    model_compensator,
+)
 from estimator_core.estimation.estimator import Estimator, EstimatorOutput, rest_configuration
 from estimator_core.model import dynamics as model
 from estimator_core.model.kinematics import (
@@ -44,9 +49,19 @@ from estimator_core.model.kinematics import (
 from estimator_core.model.modes import modal_basis
 from estimator_core.motion.trajectories import default_line
 from estimator_core.params import HOME_POSE, ParameterError, RigParameters
+from estimator_core.tunables import (
+    CONTROLLER_MODES,
+    CONTROLLER_TUNABLES,
+    FLAG_NONFINITE,
+    FLAG_SATURATED,
+    FLAG_SINGULAR,
+    PAPER_GAINS,
+    box,
+)
 from rig_emulator.loop.closedloop import ClosedLoop, ClosedLoopConfig, first_mode_input_influence
 from rig_emulator.plant.emulator import EmulatorConfig, RigEmulator, Truth
 
+P_BOUNDS, D_BOUNDS, K_BOUNDS = box("P"), box("D"), box("K")
 RIG = RigParameters()
 T = RIG.T
 GEOM = (RIG.x_10, RIG.x_20, RIG.l_J, RIG.l_2, RIG.L)
@@ -157,11 +172,205 @@ def test_nearest_table_entry_picks_the_nearest_pose():
         assert nearest_table_entry(ts, ts[j] + 1e-9) == j
 
 
+# ----------------------------------------------------------------------------- the kernels
+# of controller_step, one per equation group, each against an independent oracle
+
+
+def _kernels(mode="paper", compensation=False, velocity_error_hz=0.0, acceleration_hz=0.0,
+             **overrides):
+    """Kernel parameters and a fresh state (high-passes bypassed, G_c off unless asked)."""
+    hp = HighPassParameters(velocity_error_hz=velocity_error_hz, acceleration_hz=acceleration_hz)
+    params = ControllerParameters.for_mode(mode, compensation=compensation, highpass=hp,
+                                           **overrides)
+    kp = kernel_params(params, RIG, CompensatorParameters.paper(), None,
+                       mode_switches(mode, True, params))
+    return kp, make_controller_state()
+
+
+def _errors(rng, n):
+    """n samples of (p_est, v_est, p_des, v_des) around the home pose."""
+    home = np.asarray(HOME_POSE)
+    return [(home + rng.normal(0, 2e-3, 2), rng.normal(0, 2e-2, 2), home + rng.normal(0, 2e-3, 2),
+             rng.normal(0, 2e-2, 2)) for _ in range(n)]
+
+
+def test_controller_inputs_finite():
+    ok = [np.ones(2)] * 5
+    assert controller_inputs_finite(*ok, 0.1, np.ones(2))
+    for j in range(5):
+        bad = [a.copy() for a in ok]
+        bad[j][1] = np.nan
+        assert not controller_inputs_finite(*bad, 0.1, np.ones(2))
+    assert not controller_inputs_finite(*ok, np.inf, np.ones(2))
+    assert not controller_inputs_finite(*ok, 0.1, np.array([1.0, -np.inf]))
+
+
+def test_pd_demand_is_P_e_plus_D_e_dot():
+    """(18) with the high-pass bypassed and G_c off: u = P e + D e' exactly."""
+    kp, cs = _kernels(P=12.0, D=7.0)
+    u = np.empty(2)
+    for p_est, v_est, p_des, v_des in _errors(np.random.default_rng(1), 20):
+        pd_demand_into(kp, cs, p_est, v_est, p_des, v_des, u)
+        np.testing.assert_array_equal(u, 12.0 * (p_des - p_est) + 7.0 * (v_des - v_est))
+
+
+def test_pd_demand_with_highpass_and_compensation_equals_lfilter():
+    """The velocity-error high-pass and G_c (19) on the PD signals, sample by sample, against
+    scipy.signal.lfilter of the same (Tustin) sections over the whole sequence."""
+    import scipy.signal as ss
+
+    from estimator_core.control.filters import compensator_coefficients, highpass_coefficients
+
+    kp, cs = _kernels(compensation=True, velocity_error_hz=0.5, P=10.0, D=10.0)
+    samples = _errors(np.random.default_rng(2), 400)
+    u = np.empty((len(samples), 2))
+    for k, (p_est, v_est, p_des, v_des) in enumerate(samples):
+        pd_demand_into(kp, cs, p_est, v_est, p_des, v_des, u[k])
+    e = np.array([p_des - p_est for p_est, _, p_des, _ in samples])
+    ve = np.array([v_des - v_est for _, v_est, _, v_des in samples])
+    hp = highpass_coefficients(0.5, T)
+    gc = compensator_coefficients(CompensatorParameters.paper(), T)
+    ed = ss.lfilter(hp[:2], [1.0, hp[2]], ve, axis=0)
+    ref = ss.lfilter(gc[:3], [1.0, *gc[3:]], 10.0 * e + 10.0 * ed, axis=0)
+    np.testing.assert_allclose(u, ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
+
+
+@pytest.mark.parametrize("ee", [HOME_POSE, (HOME_POSE[0] + 0.06, HOME_POSE[1] - 0.05),
+                                (HOME_POSE[0] - 0.08, HOME_POSE[1] - 0.03)])
+def test_pd_through_the_feedthrough_inverse_equals_a_numpy_solve(ee):
+    """a_pd = D_r^{-1} u of (17)-(18) against numpy.linalg.solve of kinematics' D_r."""
+    s = inverse_kinematics(RIG, ee)
+    D, cond = _kernel_D(s)
+    D_ref = feedthrough_matrix(RIG, s)
+    kp, cs = _kernels(P=15.0, D=9.0)
+    u = np.empty(2)
+    for p_est, v_est, p_des, v_des in _errors(np.random.default_rng(3), 20):
+        pd_demand_into(kp, cs, p_est, v_est, p_des, v_des, u)
+        a0, a1, singular = feedthrough_inverse(D, cond, COND_MAX, u)
+        assert not singular
+        np.testing.assert_allclose([a0, a1], np.linalg.solve(D_ref, u), rtol=1e-10,
+                                   atol=1e-13 * np.abs(u).max())
+
+
+@pytest.mark.parametrize("cond", [COND_MAX * 1.01, math.inf, math.nan])
+def test_feedthrough_inverse_refuses_an_ill_conditioned_D_r(cond):
+    D = feedthrough_matrix(RIG, inverse_kinematics(RIG, HOME_POSE))
+    assert feedthrough_inverse(D, cond, COND_MAX, np.array([1.0, -2.0])) == (0.0, 0.0, True)
+
+
+def test_modal_damping_adds_K_with_the_least_end_effector_motion():
+    """gamma^T a = -K xi' (the loop adds K to 2 zeta_1 omega_1), and a is the solution of
+    min |D_r a| subject to that: the KKT system solved by numpy as the oracle."""
+    D, cond = _kernel_D(inverse_kinematics(RIG, HOME_POSE))
+    K, xi_dot = 6.0, 0.02
+    c = -K * xi_dot
+    for gamma in (np.array([0.8, -1.3]), np.array([-0.2, 0.05]), np.array([1.0, 1.0])):
+        a = np.array(modal_damping_accelerations(D, cond, COND_MAX, gamma, xi_dot, K))
+        assert gamma @ a == pytest.approx(c, rel=1e-12)
+        kkt = np.block([[2.0 * D.T @ D, gamma[:, None]], [gamma[None, :], np.zeros((1, 1))]])
+        a_ref = np.linalg.solve(kkt, np.array([0.0, 0.0, c]))[:2]
+        np.testing.assert_allclose(a, a_ref, rtol=1e-9)
+        # ill-conditioned D_r: along gamma itself, same modal effect
+        along = modal_damping_accelerations(D, math.inf, COND_MAX, gamma, xi_dot, K)
+        np.testing.assert_allclose(along, c * gamma / (gamma @ gamma), rtol=1e-12)
+    assert modal_damping_accelerations(D, cond, COND_MAX, np.zeros(2), xi_dot, K) == (0.0, 0.0)
+
+
+def test_limit_and_integrate_is_the_exact_solution_for_a_constant_acceleration():
+    """s_c, s_c' after n samples of a constant a_c equal the closed form s0 + v0 t + a t^2 / 2,
+    v0 + a t (no limit acting)."""
+    corr = np.zeros((3, 2))
+    corr[0] = [0.01, -0.02]
+    corr[1] = [0.05, 0.1]
+    s0, v0 = corr[0].copy(), corr[1].copy()
+    a = np.array([0.7, -1.1])
+    n = 400
+    cmd = np.zeros((3, 2))
+    for _ in range(n):
+        for i in range(2):
+            assert not limit_and_integrate(corr, i, a[i], T, RIG.a_max, RIG.v_max, RIG.stroke,
+                                           cmd)
+    t = n * T
+    np.testing.assert_allclose(corr[0], s0 + v0 * t + 0.5 * a * t * t, rtol=1e-12)
+    np.testing.assert_allclose(corr[1], v0 + a * t, rtol=1e-12)
+    np.testing.assert_array_equal(corr[2], a)
+
+
+def test_limit_and_integrate_keeps_the_total_command_within_the_drive_limits():
+    lim = (T, RIG.a_max, RIG.v_max, RIG.stroke)
+    # acceleration: the feedforward leaves 1 m/s^2 of drive 0's limit
+    cmd = np.zeros((3, 2))
+    cmd[2, 0] = RIG.a_max - 1.0
+    corr = np.zeros((3, 2))
+    assert limit_and_integrate(corr, 0, 5.0, *lim, cmd)
+    assert corr[2, 0] == 1.0 and corr[1, 0] == T and corr[0, 0] == 0.5 * T * T
+    assert not limit_and_integrate(corr, 0, -5.0, *lim, cmd)  # the other side is free
+    # velocity: drive 1 is at v_max already
+    cmd = np.zeros((3, 2))
+    cmd[1, 1] = RIG.v_max
+    corr = np.zeros((3, 2))
+    assert limit_and_integrate(corr, 1, 1.0, *lim, cmd)
+    assert corr[1, 1] == 0.0 and corr[2, 1] == 1.0
+    # stroke: drive 0 at its end; the position is held and the velocity set to zero
+    cmd = np.zeros((3, 2))
+    cmd[0, 0] = RIG.stroke
+    corr = np.zeros((3, 2))
+    corr[1, 0] = 0.01
+    assert limit_and_integrate(corr, 0, 1.0, *lim, cmd)
+    assert corr[0, 0] == 0.0 and corr[1, 0] == 0.0
+
+
+@pytest.mark.parametrize("f_r", [0.5, 2.0])
+def test_the_return_law_settles_to_1_percent_after_6_64_over_w_r(f_r):
+    """The critically damped return a_c = -w_r^2 s_c - 2 w_r s_c' integrated exactly: the
+    closed form R (1 + w_r t) e^{-w_r t} of a start from rest, and |s_c| <= 1 % R from
+    t = 6.64 / w_r on (the last crossing within two samples of the continuous one, 6.638)."""
+    wr = 2.0 * math.pi * f_r
+    R = 0.02
+    corr = np.zeros((3, 2))
+    corr[0] = [R, -R]
+    n = int(round(10.0 / wr / T))
+    s = np.empty((n + 1, 2))
+    s[0] = corr[0]
+    cmd = np.zeros((3, 2))
+    for k in range(n):
+        for i in range(2):
+            a = return_acceleration(wr, corr[0, i], corr[1, i])
+            assert not limit_and_integrate(corr, i, a, T, RIG.a_max, RIG.v_max, RIG.stroke, cmd)
+        s[k + 1] = corr[0]
+    t = np.arange(n + 1) * T
+    closed = R * (1.0 + wr * t) * np.exp(-wr * t)
+    np.testing.assert_allclose(s[:, 0], closed, rtol=0, atol=1e-3 * R)
+    np.testing.assert_array_equal(s[:, 1], -s[:, 0])
+    last_above = t[np.nonzero(np.abs(s[:, 0]) > 0.01 * R)[0][-1]]
+    assert abs(last_above - 6.638 / wr) <= 2 * T
+    assert np.all(np.abs(s[t >= 6.64 / wr, 0]) <= 0.01 * R)
+
+
+@pytest.mark.parametrize("mode", ["paper", "paper+damping"])
+def test_controller_step_first_sample_is_D_r_inverse_of_the_pd_demand(mode):
+    """controller_step composed from the kernels: from rest, filters bypassed, G_c off and
+    no modal velocity, the first correction is a_c = D_r^{-1} (P e + D e') (numpy solve),
+    integrated over one sample."""
+    kp, cs = _kernels(mode, P=10.0, D=10.0)
+    s = inverse_kinematics(RIG, HOME_POSE)
+    (p_est, v_est, p_des, v_des), = _errors(np.random.default_rng(4), 1)
+    flags = controller_step(kp, cs, p_est, v_est, p_des, v_des, s, 0.0, np.array([0.3, -0.4]),
+                            np.zeros((3, 2)))
+    assert flags == 0
+    a = np.linalg.solve(feedthrough_matrix(RIG, s), 10.0 * (p_des - p_est)
+                        + 10.0 * (v_des - v_est))
+    np.testing.assert_allclose(cs.corr[2], a, rtol=1e-10)
+    np.testing.assert_allclose(cs.corr[1], T * a, rtol=1e-10)
+    np.testing.assert_allclose(cs.corr[0], 0.5 * T * T * a, rtol=1e-10)
+
+
 # ----------------------------------------------------------------------------- parameters
 
 NOT_NUMBERS = ["5", None, True, False, [5.0], complex(1.0, 0.0)]
 NON_FINITE = [math.nan, math.inf, -math.inf]
 RETURN_BOUNDS = (0.05, 5.0)  # Hz, documented range of the return frequency
+UNIT = {name: t.unit for name, t in CONTROLLER_TUNABLES.items()}
 
 
 def _range(bounds) -> str:
@@ -176,11 +385,11 @@ def _outside(bounds) -> list[float]:
 _FLAGS = [f.name for f in dataclasses.fields(ControllerParameters)
           if f.name in ("compensation", "explore")]
 BAD_VALUES = (
-    [("P", v, ("P", _range(P_BOUNDS), "s^-2")) for v in
+    [("P", v, ("P", _range(P_BOUNDS), UNIT["P"])) for v in
      [*_outside(P_BOUNDS), 0.0, *NON_FINITE, *NOT_NUMBERS]]
-    + [("D", v, ("D", _range(D_BOUNDS), "s^-1")) for v in
+    + [("D", v, ("D", _range(D_BOUNDS), UNIT["D"])) for v in
        [*_outside(D_BOUNDS), 0.0, *NON_FINITE, *NOT_NUMBERS]]
-    + [("K", v, ("K", _range(K_BOUNDS), "s^-1")) for v in
+    + [("K", v, ("K", _range(K_BOUNDS), UNIT["K"])) for v in
        [*_outside(K_BOUNDS), *NON_FINITE, *NOT_NUMBERS]]
     + [("return_frequency_hz", v, ("return_frequency_hz", _range(RETURN_BOUNDS), "Hz")) for v in
        [*_outside(RETURN_BOUNDS), 0.0, *NON_FINITE, *NOT_NUMBERS]]

@@ -1,4 +1,4 @@
-"""The real-time loop in its own process (server.loop_process) and its shared-memory
+"""The real-time loop in its own process (server.loop) and its shared-memory
 telemetry (server.telemetry).
 
 No timed assertions: the loop's pacing is only checked for loose properties (the sample index
@@ -20,7 +20,7 @@ import pytest
 from _support import wait_for as _wait_for
 
 from estimator_core.params import HOME_POSE
-from server.loop_process import GAIN_NAMES, LoopCore, LoopProcess
+from server.loop import GAIN_NAMES, LoopCore, LoopProcess
 from server.planning import TrajectoryPlanner
 from server.protocol import (
     STATS_FIELDS,

@@ -25,7 +25,7 @@ from fastapi import FastAPI
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
-from server.loop_process import LoopProcess
+from server.loop import LoopProcess
 from server.ws import (
     DEFAULT_CHANNELS,
     FRAME_STATS,

@@ -1,27 +1,30 @@
 """End-effector feedback controller, section 5 of the paper (16)-(19), and the modal damping
 that goes beyond it.
 
-Per sample, from the estimate of that sample (never the truth) and the desired motion:
+Per sample, from the estimate of that sample (never the truth) and the desired motion, one
+kernel per equation group, called in turn by :func:`controller_step`:
 
-1. errors e = p_d - p_hat, e' = HP(v_d - v_hat) (high-pass against velocity drift);
-2. paper's PD (18) as an end-effector acceleration demand u = P e + D e' (the desired
-   acceleration is in the feedforward already), bending-mode compensation G_c (19) on u;
-3. a_pd = D_r^{-1} G_c(u) with the rigid feedthrough (17) at the estimated drive positions
-   (exact, or the nearest of the paper's 101 linearisations along the trajectory); an
-   ill-conditioned D_r (cond > cond_max) is flagged and not inverted;
-4. modal damping: a_dmp = -K gamma (gamma^T gamma)^{-1} xi'_1 with gamma the first-mode input
-   influence of the drive accelerations (xi''_1 = ... + gamma^T s''), so the loop adds K to
-   2 zeta_1 omega_1 of the first mode;
-5. a_c = HP(a_pd + a_dmp) while enabled (in mode ``damping`` the return law below is added, or
+1. :func:`pd_demand_into`: errors e = p_d - p_hat, e' = HP(v_d - v_hat) (high-pass against
+   velocity drift); the paper's PD (18) as an end-effector acceleration demand u = P e + D e'
+   (the desired acceleration is in the feedforward already), bending-mode compensation G_c
+   (19) on u;
+2. :func:`controller_feedthrough_into`, :func:`feedthrough_inverse`: a_pd = D_r^{-1} G_c(u)
+   with the rigid feedthrough (17) at the estimated drive positions (exact, or the nearest of
+   the paper's 101 linearisations along the trajectory); an ill-conditioned D_r
+   (cond > cond_max) is flagged and not inverted;
+3. :func:`modal_damping_accelerations`: a_dmp = -K xi'_1 w / (gamma^T w), w = (D_r^T D_r)^{-1}
+   gamma, with gamma the first-mode input influence of the drive accelerations (xi''_1 = ... +
+   gamma^T s''), so the loop adds K to 2 zeta_1 omega_1 of the first mode;
+4. a_c = HP(a_pd + a_dmp) while enabled (in mode ``damping`` the return law below is added, or
    the integrated damping accelerations would drift); when disabled, or for a sample with a
-   non-finite input, the critically damped return a_c = -w_r^2 s_c - 2 w_r s_c' (not
-   high-passed) brings the corrections back to zero (tau_off = 6.64 / w_r to 1 % of a start
-   from rest); a_c is limited and integrated into s_c, s_c' (exactly, for a constant a_c over
-   the sample). The filters keep their state across on/off, so switching on continues from the
-   current state (bumpless).
+   non-finite input, the critically damped :func:`return_acceleration` a_c = -w_r^2 s_c -
+   2 w_r s_c' (not high-passed) brings the corrections back to zero (tau_off = 6.64 / w_r to
+   1 % of a start from rest); :func:`limit_and_integrate` limits a_c and integrates it into
+   s_c, s_c' (exactly, for a constant a_c over the sample). The filters keep their state
+   across on/off, so switching on continues from the current state (bumpless).
 
 The kernels are allocation-free and return no arrays (they run below the reference-count-free
-closed-loop entry point).
+closed-loop entry point). Names, units and bounds of the gains: :mod:`estimator_core.tunables`.
 """
 
 from __future__ import annotations
@@ -42,45 +45,36 @@ from estimator_core.control.filters import (
 )
 from estimator_core.model.kinematics import COND_MAX
 from estimator_core.params import ParameterError, RigParameters
+from estimator_core.tunables import (
+    CONTROLLER_MODES,
+    CONTROLLER_TUNABLES,
+    FEEDTHROUGH_SOURCES,
+    FLAG_NONFINITE,
+    FLAG_SATURATED,
+    FLAG_SINGULAR,
+    PAPER_GAINS,
+    box,
+    check,
+)
 
-CONTROLLER_MODES = ("off", "paper", "damping", "paper+damping")
-FEEDTHROUGH_SOURCES = ("exact", "table")
-
-# documented bounds of the tunable values: the box of the stability map (issue 10 criterion:
-# no growth after the motion, within 0.5 mm for 60 s at rest on seeds 0-4) that is stable for
-# both modes. D 15 and above self-excite with the paper's 1-mode estimator (README).
-P_BOUNDS = (5.0, 20.0)  # s^-2
-D_BOUNDS = (5.0, 12.5)  # s^-1
-EXPLORE_BOUNDS = (0.0, 200.0)  # P and D of the stability map (explore=True), exclusive of 0
-K_BOUNDS = (0.0, 10.0)  # s^-1, added 2 zeta_1 omega_1; 20 left 0.65 mm at rest in `damping`
-RETURN_BOUNDS_HZ = (0.05, 5.0)
-PAPER_GAINS = (5.0, 20.0)  # P s^-2, D s^-1 of the paper's experiment (outside the box here)
+# the gains' bounds (aliases of the tunables table, for the stability map's points)
+P_BOUNDS = box("P")  # 1/s^2, the validated (stable) box
+D_BOUNDS = box("D")  # 1/s
+K_BOUNDS = box("K")  # 1/s, added 2 zeta_1 omega_1; 20 left 0.65 mm at rest in `damping`
+RETURN_BOUNDS_HZ = box("return_frequency_hz")
 
 # indices into ControllerKernelParams.values
 _P, _D, _K, _WR, _ALIM, _VLIM, _STROKE, _COND, _T, _X10, _X20, _LJ, _L2, _L = range(14)
 # indices into the int64 switch array
 SW_ENABLED, SW_PAPER, SW_DAMPING, SW_COMPENSATION, SW_TABLE = range(5)
-# flag bits of the per-sample status
-FLAG_SATURATED = 1
-FLAG_SINGULAR = 2
-FLAG_NONFINITE = 4
-
-
-def _bounded(name: str, value: object, lo: float, hi: float, unit: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise ParameterError(f"controller {name} must be a number in [{lo:g}, {hi:g}] {unit}, "
-                             f"got {value!r}")
-    v = float(value)
-    if not (math.isfinite(v) and lo <= v <= hi):
-        raise ParameterError(f"controller {name} = {value!r} is outside the validated range "
-                             f"[{lo:g}, {hi:g}] {unit}")
-    return v
+COND_MAX_RANGE = (2.0, 1e6)  # accepted cond_max
 
 
 @dataclass(frozen=True)
 class ControllerParameters:
-    """Tuning of the end-effector controller (SI units). Validated on construction; the gain
-    bounds are the stable set of the stability map (README)."""
+    """Tuning of the end-effector controller (SI units). Validated on construction against
+    :data:`estimator_core.tunables.CONTROLLER_TUNABLES` (P, D: the stable box of the stability
+    map, docs/controller.md; up to 200 with ``allow_unstable``)."""
 
     P: float = PAPER_GAINS[0]  # s^-2, the paper's P
     D: float = D_BOUNDS[1]  # s^-1: the paper's 20 self-excites here; the nearest in the box
@@ -100,25 +94,9 @@ class ControllerParameters:
                 raise ParameterError(f"{name} must be True or False, got "
                                      f"{getattr(self, name)!r}")
         wide = self.explore or self.allow_unstable
-        p_b, d_b = (EXPLORE_BOUNDS, EXPLORE_BOUNDS) if wide else (P_BOUNDS, D_BOUNDS)
-        for name, bounds, unit in (("P", p_b, "s^-2"), ("D", d_b, "s^-1")):
-            value = getattr(self, name)
-            try:
-                object.__setattr__(self, name, _bounded(name, value, *bounds, unit))
-            except ParameterError as err:
-                if wide:
-                    raise
-                raise ParameterError(
-                    f"{err}: outside it the closed loop was found unstable or not checked "
-                    f"(stability map, README); pass allow_unstable=True (API "
-                    f'"allow_unstable": true, CLI --allow-unstable-gains) to use it anyway'
-                ) from None
-        if self.P <= 0 or self.D <= 0:
-            raise ParameterError("controller P and D must be > 0")
-        object.__setattr__(self, "K", _bounded("damping gain K", self.K, *K_BOUNDS, "s^-1"))
-        object.__setattr__(self, "return_frequency_hz",
-                           _bounded("return_frequency_hz", self.return_frequency_hz,
-                                    *RETURN_BOUNDS_HZ, "Hz"))
+        for name in ("P", "D", "K", "return_frequency_hz"):  # bounds: estimator_core.tunables
+            object.__setattr__(self, name, check(name, getattr(self, name),
+                                                 allow_unstable=wide, where="controller "))
         if self.feedthrough not in FEEDTHROUGH_SOURCES:
             raise ParameterError(f"feedthrough must be one of {FEEDTHROUGH_SOURCES}, "
                                  f"got {self.feedthrough!r}")
@@ -130,14 +108,20 @@ class ControllerParameters:
             raise ParameterError("compensator must be a CompensatorParameters or None")
         if not isinstance(self.highpass, HighPassParameters):
             raise ParameterError("highpass must be a HighPassParameters")
-        _bounded("cond_max", self.cond_max, 2.0, 1e6, "")
+        lo, hi = COND_MAX_RANGE
+        c = self.cond_max
+        if (isinstance(c, bool) or not isinstance(c, (int, float, np.floating, np.integer))
+                or not (math.isfinite(c) and lo <= c <= hi)):
+            raise ParameterError(f"controller cond_max must be a number in [{lo:g}, {hi:g}], "
+                                 f"got {c!r}")
 
     @classmethod
     def for_mode(cls, mode: str, **overrides) -> ControllerParameters:
-        """Documented defaults of a controller mode (README): `paper` the paper's P = 5 s^-2
-        and the box's largest D (the paper's D = 20 s^-1 self-excites on this rig; it stays
-        reachable with ``allow_unstable=True``); `paper+damping` P = 10 s^-2, D = 10 s^-1,
-        K = 6 s^-1; `damping` and `off` K = 6 s^-1. ``overrides`` replace single fields."""
+        """Documented defaults of a controller mode (docs/controller.md): `paper` the paper's
+        P = 5 s^-2 and the box's largest D (the paper's D = 20 s^-1 self-excites on this rig;
+        it stays reachable with ``allow_unstable=True``); `paper+damping` P = 10 s^-2,
+        D = 10 s^-1, K = 6 s^-1; `damping` and `off` K = 6 s^-1. ``overrides`` replace single
+        fields."""
         if mode not in CONTROLLER_MODES:
             raise ParameterError(f"controller mode must be one of {CONTROLLER_MODES}, "
                                  f"got {mode!r}")
@@ -147,7 +131,7 @@ class ControllerParameters:
     @property
     def within_box(self) -> bool:
         """P and D inside the validated (stable) box."""
-        return (P_BOUNDS[0] <= self.P <= P_BOUNDS[1]) and (D_BOUNDS[0] <= self.D <= D_BOUNDS[1])
+        return all(getattr(self, n) in CONTROLLER_TUNABLES[n].bounds for n in ("P", "D"))
 
     @property
     def warning(self) -> str | None:
@@ -155,10 +139,10 @@ class ControllerParameters:
         inside it)."""
         if self.within_box:
             return None
-        return (f"gains P = {self.P:g} s^-2, D = {self.D:g} s^-1 are outside the validated "
-                f"box P in [{P_BOUNDS[0]:g}, {P_BOUNDS[1]:g}] s^-2, D in [{D_BOUNDS[0]:g}, "
-                f"{D_BOUNDS[1]:g}] s^-1: the closed loop may self-excite (stability map, "
-                f"README)")
+        p, d = CONTROLLER_TUNABLES["P"], CONTROLLER_TUNABLES["D"]
+        return (f"gains P = {self.P:g} {p.unit}, D = {self.D:g} {d.unit} are outside the "
+                f"validated box P in {p.bounds.text(p.unit)}, D in {d.bounds.text(d.unit)}: "
+                f"the closed loop may self-excite (stability map, docs/controller.md)")
 
     @property
     def tau_off(self) -> float:
@@ -285,6 +269,129 @@ def nearest_table_entry(table_s, s):
 
 
 @njit
+def controller_inputs_finite(p_est, v_est, p_des, v_des, s_est, xi_dot, gamma):
+    """True when every input of :func:`controller_step` is finite (a non-finite one must not
+    reach the filter states)."""
+    ok = np.isfinite(xi_dot) and np.isfinite(gamma[0]) and np.isfinite(gamma[1])
+    for i in range(2):
+        if not (np.isfinite(p_est[i]) and np.isfinite(v_est[i]) and np.isfinite(p_des[i])
+                and np.isfinite(v_des[i]) and np.isfinite(s_est[i])):
+            ok = False
+    return ok
+
+
+@njit
+def pd_demand_into(kp, cs, p_est, v_est, p_des, v_des, u):
+    """PD (18) as an end-effector acceleration demand u = P e + D HP(e') per axis (the
+    desired acceleration is in the feedforward), then G_c (19) on u if switched on; u (2,).
+    Steps the velocity-error high-pass and G_c states."""
+    v = kp.values
+    for i in range(2):
+        e = p_des[i] - p_est[i]
+        ed = first_order_step(kp.hp_vel, cs.hp_vel[i], v_des[i] - v_est[i])
+        ui = v[_P] * e + v[_D] * ed
+        if kp.switches[SW_COMPENSATION]:
+            ui = biquad_step(kp.gc, cs.gc[i], ui)
+        u[i] = ui
+
+
+@njit
+def controller_feedthrough_into(kp, s_est, inputs_ok, D):
+    """D_r (17) at the estimated drive positions into D (2, 2): the nearest entry of the
+    paper's table, or exact (only for finite inputs). Returns its condition number (inf
+    where not evaluated)."""
+    v = kp.values
+    if kp.switches[SW_TABLE]:
+        j = nearest_table_entry(kp.table_s, s_est)
+        for a in range(2):
+            for b in range(2):
+                D[a, b] = kp.table_D[j, a, b]
+        return condition_2x2(D)
+    if inputs_ok:
+        return rigid_feedthrough_into(s_est, v[_X10], v[_X20], v[_LJ], v[_L2], v[_L], D)
+    return np.inf
+
+
+@njit
+def solve_2x2(D, b0, b1):
+    """x = D^{-1} b of a 2 x 2 matrix by Cramer's rule (D regular)."""
+    det_ = D[0, 0] * D[1, 1] - D[0, 1] * D[1, 0]
+    return (D[1, 1] * b0 - D[0, 1] * b1) / det_, (-D[1, 0] * b0 + D[0, 0] * b1) / det_
+
+
+@njit
+def feedthrough_inverse(D, cond, cond_max, u):
+    """Drive accelerations a_pd = D_r^{-1} u of (18). Returns (a_pd0, a_pd1, singular): an
+    ill-conditioned D_r (not cond <= cond_max) is not inverted (zeros, singular True)."""
+    if not cond <= cond_max:
+        return 0.0, 0.0, True
+    a0, a1 = solve_2x2(D, u[0], u[1])
+    return a0, a1, False
+
+
+@njit
+def modal_damping_accelerations(D, cond, cond_max, gamma, xi_dot, K):
+    """a_dmp = -K xi'_1 w / (gamma^T w) (beyond the paper): with gamma the first mode's input
+    influence of the drive accelerations (xi''_1 = ... + gamma^T s''), the loop adds K to
+    2 zeta_1 omega_1. Direction w = W gamma, W = (D_r^T D_r)^{-1}: the drive acceleration
+    that moves the rigid end-effector least per unit of modal effect (w = gamma where D_r is
+    ill-conditioned). Zero where gamma^T w is not > 0."""
+    w0 = gamma[0]
+    w1 = gamma[1]
+    if cond <= cond_max:
+        m00 = D[0, 0] * D[0, 0] + D[1, 0] * D[1, 0]
+        m01 = D[0, 0] * D[0, 1] + D[1, 0] * D[1, 1]
+        m11 = D[0, 1] * D[0, 1] + D[1, 1] * D[1, 1]
+        dm = m00 * m11 - m01 * m01
+        w0 = (m11 * gamma[0] - m01 * gamma[1]) / dm
+        w1 = (-m01 * gamma[0] + m00 * gamma[1]) / dm
+    g2 = gamma[0] * w0 + gamma[1] * w1
+    if not g2 > 0.0:
+        return 0.0, 0.0
+    fac = -K * xi_dot / g2
+    return fac * w0, fac * w1
+
+
+@njit
+def return_acceleration(wr, s_c, sd_c):
+    """The critically damped return to zero a_c = -w_r^2 s_c - 2 w_r s_c' (1 % of a start
+    from rest after 6.64 / w_r)."""
+    return -wr * wr * s_c - 2.0 * wr * sd_c
+
+
+@njit
+def limit_and_integrate(corr, i, a, T, a_max, v_max, stroke, cmd_next):
+    """Limit a_c of drive i so that the total command (feedforward cmd_next (3, 2) plus the
+    correction) stays within |s''| <= a_max, |s'| <= v_max, |s| <= stroke, integrating
+    exactly for a constant a_c over the sample: s_c' += T a_c, s_c += T s_c' + T^2 a_c / 2
+    (at the stroke limit s_c' is set to 0). Writes corr[:, i] = s_c, s_c', a_c; returns True
+    if a limit acted."""
+    saturated = False
+    a_lo = -a_max - cmd_next[2, i]
+    a_hi = a_max - cmd_next[2, i]
+    if a < a_lo or a > a_hi:
+        a = min(max(a, a_lo), a_hi)
+        saturated = True
+    vd = corr[1, i] + T * a
+    sd = corr[0, i] + T * corr[1, i] + 0.5 * T * T * a
+    v_lo = -v_max - cmd_next[1, i]
+    v_hi = v_max - cmd_next[1, i]
+    if vd < v_lo or vd > v_hi:
+        vd = min(max(vd, v_lo), v_hi)
+        saturated = True
+    s_lo = -stroke - cmd_next[0, i]
+    s_hi = stroke - cmd_next[0, i]
+    if sd < s_lo or sd > s_hi:
+        sd = min(max(sd, s_lo), s_hi)
+        vd = 0.0
+        saturated = True
+    corr[0, i] = sd
+    corr[1, i] = vd
+    corr[2, i] = a
+    return saturated
+
+
+@njit
 def controller_step(kp, cs, p_est, v_est, p_des, v_des, s_est, xi_dot, gamma, cmd_next):
     """One sample of the controller block (see the module docstring), in place on ``cs``.
 
@@ -297,75 +404,38 @@ def controller_step(kp, cs, p_est, v_est, p_des, v_des, s_est, xi_dot, gamma, cm
     """
     v = kp.values
     sw = kp.switches
-    T = v[_T]
     flags = 0
-    sc = cs.scratch
     # a non-finite input must not reach the filter states: flag it, hold the filters and
     # fall back to the return law for this sample
-    inputs_ok = np.isfinite(xi_dot) and np.isfinite(gamma[0]) and np.isfinite(gamma[1])
-    for i in range(2):
-        if not (np.isfinite(p_est[i]) and np.isfinite(v_est[i]) and np.isfinite(p_des[i])
-                and np.isfinite(v_des[i]) and np.isfinite(s_est[i])):
-            inputs_ok = False
+    inputs_ok = controller_inputs_finite(p_est, v_est, p_des, v_des, s_est, xi_dot, gamma)
     if not inputs_ok:
         flags |= FLAG_NONFINITE
-    # 1-2: PD demand on the end-effector error, velocity error high-passed, G_c on the signals
-    for i in range(2):
-        u = 0.0
-        if inputs_ok:
-            e = p_des[i] - p_est[i]
-            ed = first_order_step(kp.hp_vel, cs.hp_vel[i], v_des[i] - v_est[i])
-            u = v[_P] * e + v[_D] * ed
-            if sw[SW_COMPENSATION]:
-                u = biquad_step(kp.gc, cs.gc[i], u)
-        sc[i] = u
-    # 3: through D_r^{-1} at the estimated drive positions
-    D = cs.scratch[2:6].reshape((2, 2))
-    if sw[SW_TABLE]:
-        j = nearest_table_entry(kp.table_s, s_est)
-        for a in range(2):
-            for b in range(2):
-                D[a, b] = kp.table_D[j, a, b]
-        cond = condition_2x2(D)
-    elif inputs_ok:
-        cond = rigid_feedthrough_into(s_est, v[_X10], v[_X20], v[_LJ], v[_L2], v[_L], D)
+    # 1-2: PD (18) on the end-effector error, G_c (19) on the signals
+    u = cs.scratch[0:2]
+    if inputs_ok:
+        pd_demand_into(kp, cs, p_est, v_est, p_des, v_des, u)
     else:
-        cond = np.inf
+        u[0] = 0.0
+        u[1] = 0.0
+    # 3: through D_r^{-1} (17) at the estimated drive positions
+    D = cs.scratch[2:6].reshape((2, 2))
+    cond = controller_feedthrough_into(kp, s_est, inputs_ok, D)
     a_pd0 = 0.0
     a_pd1 = 0.0
-    if not inputs_ok:
-        pass
-    elif not cond <= v[_COND]:
-        flags |= FLAG_SINGULAR
-    else:
-        det_ = D[0, 0] * D[1, 1] - D[0, 1] * D[1, 0]
-        a_pd0 = (D[1, 1] * sc[0] - D[0, 1] * sc[1]) / det_
-        a_pd1 = (-D[1, 0] * sc[0] + D[0, 0] * sc[1]) / det_
+    if inputs_ok:
+        a_pd0, a_pd1, singular = feedthrough_inverse(D, cond, v[_COND], u)
+        if singular:
+            flags |= FLAG_SINGULAR
     # 4: modal damping through the first mode's input influence
-    # direction: the drive acceleration that moves the rigid end-effector least per unit of
-    # modal effect, a = W gamma / (gamma^T W gamma) with W = (D_r^T D_r)^{-1}
     a_d0 = 0.0
     a_d1 = 0.0
-    w0 = gamma[0]
-    w1 = gamma[1]
-    if cond <= v[_COND]:
-        m00 = D[0, 0] * D[0, 0] + D[1, 0] * D[1, 0]
-        m01 = D[0, 0] * D[0, 1] + D[1, 0] * D[1, 1]
-        m11 = D[0, 1] * D[0, 1] + D[1, 1] * D[1, 1]
-        dm = m00 * m11 - m01 * m01
-        w0 = (m11 * gamma[0] - m01 * gamma[1]) / dm
-        w1 = (-m01 * gamma[0] + m00 * gamma[1]) / dm
-    g2 = gamma[0] * w0 + gamma[1] * w1
-    if inputs_ok and g2 > 0.0:
-        fac = -v[_K] * xi_dot / g2
-        a_d0 = fac * w0
-        a_d1 = fac * w1
+    if inputs_ok:
+        a_d0, a_d1 = modal_damping_accelerations(D, cond, v[_COND], gamma, xi_dot, v[_K])
     # 5: switch, high-pass, limit, integrate
     corr = cs.corr
-    wr = v[_WR]
     for i in range(2):
         # the feedback part is high-passed; the return law is not (it must reach zero)
-        ret = -wr * wr * corr[0, i] - 2.0 * wr * corr[1, i]
+        ret = return_acceleration(v[_WR], corr[0, i], corr[1, i])
         fb = 0.0
         if sw[SW_PAPER]:
             fb += a_pd0 if i == 0 else a_pd1
@@ -382,28 +452,8 @@ def controller_step(kp, cs, p_est, v_est, p_des, v_des, s_est, xi_dot, gamma, cm
             flags |= FLAG_NONFINITE
             a = 0.0
             cs.hp_acc[i, 0] = 0.0
-        # total command within the drive limits: |s''| <= a_max, |s'| <= v_max, |s| <= stroke
-        a_lo = -v[_ALIM] - cmd_next[2, i]
-        a_hi = v[_ALIM] - cmd_next[2, i]
-        if a < a_lo or a > a_hi:
-            a = min(max(a, a_lo), a_hi)
+        if limit_and_integrate(corr, i, a, v[_T], v[_ALIM], v[_VLIM], v[_STROKE], cmd_next):
             flags |= FLAG_SATURATED
-        vd = corr[1, i] + T * a
-        sd = corr[0, i] + T * corr[1, i] + 0.5 * T * T * a
-        v_lo = -v[_VLIM] - cmd_next[1, i]
-        v_hi = v[_VLIM] - cmd_next[1, i]
-        if vd < v_lo or vd > v_hi:
-            vd = min(max(vd, v_lo), v_hi)
-            flags |= FLAG_SATURATED
-        s_lo = -v[_STROKE] - cmd_next[0, i]
-        s_hi = v[_STROKE] - cmd_next[0, i]
-        if sd < s_lo or sd > s_hi:
-            sd = min(max(sd, s_lo), s_hi)
-            vd = 0.0
-            flags |= FLAG_SATURATED
-        corr[0, i] = sd
-        corr[1, i] = vd
-        corr[2, i] = a
     cs.flags[0] = flags
     return flags
 
@@ -482,14 +532,16 @@ class Controller:
 
 
 def first_mode_gamma(q: np.ndarray, c) -> np.ndarray:
-    """d q_e1'' / d s'' (2,) of the minimal equations (6) at q (numpy; the closed-loop kernel
-    evaluates the same expression with the estimator's expansion-point basis)."""
-    from estimator_core.model.dynamics import input_matrix, mass_matrix, tangent_basis
+    """d q_e1'' / d s'' (2,) of the minimal equations (6) at q, with the tangent basis at q
+    (the kernel the closed loop evaluates with the estimator's expansion-point basis)."""
+    from estimator_core.estimation.estimator import first_mode_input_influence
+    from estimator_core.model.dynamics import mass_matrix, tangent_basis
 
-    Qc, Jc, Rc = tangent_basis(np.ascontiguousarray(q, dtype=float), c)
-    M = mass_matrix(q, c)
-    B = input_matrix(q, c)
-    E = np.array([[1.0, -1.0], [0.0, 0.0]])
-    W = Qc @ np.linalg.solve(Rc.T, E)
-    xi = np.linalg.solve(Jc.T @ M @ Jc, Jc.T @ (B + M @ W))
-    return Jc[2] @ xi - W[2]
+    q = np.ascontiguousarray(q, dtype=float)
+    Qc, Jc, Rc = tangent_basis(q, c)
+    Ainv = np.linalg.inv(Jc.T @ mass_matrix(q, c) @ Jc)
+    f, m = Jc.shape
+    gamma = np.empty(2)
+    first_mode_input_influence(q, Jc, Qc, Rc, Ainv, c, np.empty((f, f)), np.empty((f, 2)),
+                               np.empty((f, 2)), np.empty((m, 2)), gamma)
+    return gamma

@@ -27,6 +27,7 @@ import numpy as np
 
 from estimator_core._jit import njit
 from estimator_core.params import ParameterError
+from estimator_core.tunables import check
 
 # ---------------------------------------------------------------------------------------------
 # kernels
@@ -256,7 +257,6 @@ def model_compensator(basis, *, omega_f_sq: float = 1000.0, two_zeta_f_omega_f: 
 # ---------------------------------------------------------------------------------------------
 # high-pass filters of Fig. 6
 
-HIGHPASS_MAX_HZ = 2.0  # validated: the closed loop stays stable with corners 0-2 Hz (README)
 BYPASS = (1.0, 0.0, 0.0)  # first-order coefficients of y = x
 
 
@@ -276,9 +276,10 @@ class HighPassParameters:
     acceleration_hz: on the acceleration corrections a_c before they are integrated into s_c
         and s_c' (no drift of s_c after the controller is switched off).
 
-    Each corner must be finite, >= 0 (0 bypasses the filter: y = x) and <= 2 Hz (the range
-    over which the closed loop was checked stable, below the 2.5 Hz mode);
-    :meth:`coefficients` also requires it below the Nyquist frequency 0.5/T.
+    Each corner must lie in its range of :data:`estimator_core.tunables.CONTROLLER_TUNABLES`
+    ([0, 2] Hz: 0 bypasses the filter, y = x; up to 2 Hz the closed loop was checked stable,
+    below the 2.5 Hz mode); :meth:`coefficients` also requires it below the Nyquist frequency
+    0.5/T.
     """
 
     gauge_hz: float = 0.0
@@ -287,10 +288,8 @@ class HighPassParameters:
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            v = getattr(self, f.name)
-            if not (_is_number(v) and math.isfinite(v) and 0.0 <= v <= HIGHPASS_MAX_HZ):
-                raise ParameterError(f"HighPassParameters.{f.name} must be finite, >= 0 "
-                                     f"(0 = bypass) and <= {HIGHPASS_MAX_HZ} Hz, got {v!r}")
+            object.__setattr__(self, f.name, check(f.name, getattr(self, f.name),
+                                                   where="HighPassParameters."))
 
     def coefficients(self, T) -> HighPassCoefficients:
         """(gauge, velocity_error, acceleration) first-order coefficients [b0, b1, a1];

@@ -20,8 +20,7 @@ from estimator_core.model.analysis import drives_locked_modes
 from estimator_core.model.modes import ModalBasis
 from estimator_core.motion.trajectories import Array, Trajectory, _Timed
 from estimator_core.params import HOME_POSE, ParameterError
-
-SHAPER_KINDS: tuple[str, ...] = ("none", "zv", "zvd")
+from estimator_core.tunables import SHAPER_KINDS
 
 
 def _real(name: str, value: object, allowed: str) -> float:

@@ -23,7 +23,6 @@ One module per role:
 from server.loop.client import EVENT_HISTORY, LoopClient
 from server.loop.core import (
     BATCH,
-    ESTIMATOR_BOUNDS,
     FAULT_BITS,
     FLAG_FAULT,
     CommandError,
@@ -43,7 +42,7 @@ from server.loop.process import START_METHOD, LoopProcess
 from server.protocol import GAIN_NAMES, LOOP_STATES, SCHEDULING, STATS_FIELDS, STOP_DURATION_S
 
 __all__ = [
-    "BATCH", "ESTIMATOR_BOUNDS", "EVENT_HISTORY", "FAULT_BITS", "FLAG_FAULT", "GAIN_NAMES",
+    "BATCH", "EVENT_HISTORY", "FAULT_BITS", "FLAG_FAULT", "GAIN_NAMES",
     "LATENESS_WINDOW", "LOOP_STATES", "MAX_CATCHUP", "MAX_COMMANDS_PER_BOUNDARY", "NICE",
     "PERIOD_S", "RT_PRIORITY", "SCHEDULING", "START_METHOD", "STATS_FIELDS", "STOP_DURATION_S",
     "CommandError", "LoopClient", "LoopCore", "LoopProcess", "LoopSettings", "raise_priority",

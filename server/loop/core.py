@@ -27,9 +27,15 @@ import traceback
 
 import numpy as np
 
-from estimator_core.control.controller import CONTROLLER_MODES, FLAG_NONFINITE, FLAG_SATURATED
-from estimator_core.motion.trajectories import HoldTrajectory
+from estimator_core.motion.trajectories import STOP_MAX_S, STOP_MIN_S, HoldTrajectory
 from estimator_core.params import HOME_POSE, ParameterError
+from estimator_core.tunables import (
+    CONTROLLER_MODES,
+    FLAG_FAULT,
+    FLAG_NONFINITE,
+    FLAG_SATURATED,
+    check,
+)
 from server.protocol import (
     QUERIES,
     STOP_DURATION_S,
@@ -69,7 +75,6 @@ from server.telemetry import (
 )
 
 BATCH = 40  # samples per batch
-FLAG_FAULT = 8  # = rig_emulator.loop.closedloop.FLAG_FAULT (to be defined once)
 FAULT_BITS = FLAG_NONFINITE | FLAG_FAULT | FLAG_SATURATED  # clamped commands latch a fault
 
 
@@ -78,13 +83,6 @@ class CommandError(ValueError):
 
 
 _HIGHPASS_GAINS = {"velocity_error_hz", "acceleration_hz", "gauge_hz"}
-ESTIMATOR_BOUNDS: dict[str, tuple[float, float, str]] = {
-    "sigma_m": (1e-3, 1e3, "m/s^2"),
-    "q_position": (1e-16, 1.0, "(kg^1/2 m)^2/s"),
-    "q_velocity": (1e-12, 1e2, "(kg^1/2 m/s)^2/s"),
-    "q_offset": (1e-14, 1.0, "(1/m)^2/s"),
-    "sigma_kappa": (1e-6, 1e-1, "1/m"),
-}
 
 
 class LoopCore:
@@ -306,6 +304,7 @@ class LoopCore:
     def count_rejected(self) -> None:
         """A message the pacer could not even hand over (not a Request, or undecodable)."""
         self.commands_rejected += 1
+
     def _gains(self) -> Gains:
         p = self.loop.params
         hp = p.highpass
@@ -324,12 +323,10 @@ class LoopCore:
         allow_unstable, changes = cmd.allow_unstable, cmd.changes()
         if allow_unstable is not None and not isinstance(allow_unstable, bool):
             raise ValueError(f"allow_unstable must be true or false, got {allow_unstable!r}")
-        for name, v in changes.items():
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
-                raise ValueError(f"{name} must be a finite number, got {v!r}")
         cur = self.loop.params
-        hp_changes = {k: float(v) for k, v in changes.items() if k in _HIGHPASS_GAINS}
-        top = {k: float(v) for k, v in changes.items() if k not in _HIGHPASS_GAINS}
+        # each value is checked once, by the parameter dataclasses (estimator_core.tunables)
+        hp_changes = {k: v for k, v in changes.items() if k in _HIGHPASS_GAINS}
+        top = {k: v for k, v in changes.items() if k not in _HIGHPASS_GAINS}
         if allow_unstable is None:
             allow_unstable = cur.allow_unstable and not ({"P", "D"} & set(changes))
         params = dataclasses.replace(cur, highpass=dataclasses.replace(cur.highpass,
@@ -404,8 +401,6 @@ class LoopCore:
         duration = STOP_DURATION_S if cmd.duration is None else cmd.duration
         if not isinstance(duration, (int, float)) or isinstance(duration, bool):
             raise TypeError(f"duration must be a number of seconds, got {duration!r}")
-        from rig_emulator.loop.closedloop import STOP_MAX_S, STOP_MIN_S
-
         if not (math.isfinite(duration) and STOP_MIN_S <= duration <= STOP_MAX_S):
             raise ValueError(f"stop duration must be in [{STOP_MIN_S:g}, {STOP_MAX_S:g}] s, "
                              f"got {duration!r}")
@@ -437,17 +432,11 @@ class LoopCore:
             else p.dae.q_velocity, q_offset=p.dae.q_offset, sigma_kappa=p.dae.sigma_kappa)
 
     def _set_estimator(self, cmd: SetEstimator) -> EstimatorTuning:
-        changes = cmd.changes()
-        for name, v in changes.items():
-            lo, hi, unit = ESTIMATOR_BOUNDS[name]
-            if (not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v)
-                    or not lo <= v <= hi):
-                raise ValueError(f"{name} must be a number in [{lo:g}, {hi:g}] {unit}, got "
-                                 f"{v!r}")
+        changes = {name: check(name, v) for name, v in cmd.changes().items()}  # all first
         est = self.loop.estimator
         p = est.params
-        act = {k: float(v) for k, v in changes.items() if k == "sigma_m"}
-        dae = {k: float(v) for k, v in changes.items() if k != "sigma_m"}
+        act = {k: v for k, v in changes.items() if k == "sigma_m"}
+        dae = {k: v for k, v in changes.items() if k != "sigma_m"}
         params = dataclasses.replace(p, actuator=dataclasses.replace(p.actuator, **act),
                                      dae=dataclasses.replace(p.dae, **dae))
         est.retune(params)

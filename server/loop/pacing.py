@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from estimator_core.control.controller import CONTROLLER_MODES
 from estimator_core.params import HOME_POSE
+from estimator_core.tunables import CONTROLLER_MODES
 from server.loop.core import BATCH, LoopCore, checked_start_mode
 from server.protocol import (
     LOOP_STATES,

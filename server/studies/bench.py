@@ -46,6 +46,22 @@ def _check_count(name: str, value: object, minimum: int) -> int:
     return int(value)
 
 
+def _time_per_sample(next_batch: Callable[[], tuple], run: Callable[..., object],
+                     batches: int, warmup: int, samples: int) -> dict:
+    """The one timing loop of every part: ``warmup`` untimed calls, then ``batches`` timed
+    calls ``run(*next_batch())`` (only ``run`` is timed); wall time per sample [µs] as
+    :func:`_timing` (median with p10/p90)."""
+    for _ in range(warmup):
+        run(*next_batch())
+    per_step = np.empty(batches)
+    for i in range(batches):
+        args = next_batch()
+        t0 = time.perf_counter()
+        run(*args)
+        per_step[i] = (time.perf_counter() - t0) / samples * 1e6
+    return _timing(per_step)
+
+
 def bench_emulator(n_modes: int, batches: int = DEFAULT_BATCHES, batch: int = DEFAULT_BATCH,
                    warmup: int = DEFAULT_WARMUP) -> dict:
     """Median (p10, p90) wall time per sample [µs] of ``RigEmulator.run`` on batches of
@@ -63,26 +79,18 @@ def bench_emulator(n_modes: int, batches: int = DEFAULT_BATCHES, batch: int = DE
     s_rest = cmds[0, 0].copy()
     pos = 0
 
-    def next_batch() -> np.ndarray:
+    def next_batch() -> tuple[np.ndarray]:
         nonlocal pos
         if pos + batch > cmds.shape[0]:
             emu.reset_at_rest(s_rest)
             pos = 0
         chunk = cmds[pos:pos + batch]
         pos += batch
-        return chunk
+        return (chunk,)
 
-    for _ in range(warmup):
-        emu.run(next_batch())
-    per_step = np.empty(batches)
-    for i in range(batches):
-        chunk = next_batch()
-        t0 = time.perf_counter()
-        emu.run(chunk)
-        per_step[i] = (time.perf_counter() - t0) / batch * 1e6
     return {
         "n_modes": int(n_modes),
-        **_timing(per_step),
+        **_time_per_sample(next_batch, emu.run, batches, warmup, batch),
         "batches": batches,
         "batch_samples": batch,
         "steps": batches * batch,
@@ -147,17 +155,9 @@ def bench_estimator(n_modes: int, batches: int = DEFAULT_BATCHES, batch: int = D
         pos += batch
         return chunk
 
-    for _ in range(warmup):
-        est.run(*next_batch())
-    per_step = np.empty(batches)
-    for i in range(batches):
-        s_chunk, k_chunk = next_batch()
-        t0 = time.perf_counter()
-        est.run(s_chunk, k_chunk)
-        per_step[i] = (time.perf_counter() - t0) / batch * 1e6
     return {
         "n_modes": int(n_modes),
-        **_timing(per_step),
+        **_time_per_sample(next_batch, est.run, batches, warmup, batch),
         "batches": batches,
         "batch_samples": batch,
         "steps": batches * batch,
@@ -236,7 +236,7 @@ def bench_closed_loop(batches: int = DEFAULT_BATCHES, batch: int = DEFAULT_BATCH
     n_line = loop._ff.t.size - 1
     done = 0
 
-    def step() -> None:
+    def step() -> None:  # timed with its restart, as the loop process would see it
         nonlocal loop, done
         if done + batch > n_line:
             loop = _closed_loop()
@@ -244,14 +244,7 @@ def bench_closed_loop(batches: int = DEFAULT_BATCHES, batch: int = DEFAULT_BATCH
         loop.advance(batch)
         done += batch
 
-    for _ in range(warmup):
-        step()
-    per_step = np.empty(batches)
-    for i in range(batches):
-        t0 = time.perf_counter()
-        step()
-        per_step[i] = (time.perf_counter() - t0) / batch * 1e6
-    return _timing(per_step)
+    return _time_per_sample(tuple, step, batches, warmup, batch)
 
 
 def bench_controller(batches: int = DEFAULT_BATCHES, batch: int = DEFAULT_BATCH) -> dict:
@@ -271,21 +264,20 @@ def bench_controller(batches: int = DEFAULT_BATCHES, batch: int = DEFAULT_BATCH)
     corr = np.empty((batch, 3, 2))
     flags = np.empty(batch, dtype=np.int64)
     kp, cs = loop._kp, loop.state
-    per_step = np.empty(batches)
     pos = 0
-    for i in range(batches + DEFAULT_WARMUP):
+
+    def next_batch() -> tuple[np.ndarray, ...]:
+        nonlocal pos
         if pos + batch > n:
             pos = 0
         sl = slice(pos, pos + batch)
-        args = [np.ascontiguousarray(a[sl]) for a in (s.ee, s.ee_vel, p_des, v_des, S_est,
-                                                     c.xi_dot, gamma, cmd_next)]
-        t0 = time.perf_counter()
-        controller_run_into(kp, cs, *args, corr, flags)
-        dt = (time.perf_counter() - t0) / batch * 1e6
-        if i >= DEFAULT_WARMUP:
-            per_step[i - DEFAULT_WARMUP] = dt
         pos += batch
-    return _timing(per_step)
+        return tuple(np.ascontiguousarray(a[sl]) for a in (s.ee, s.ee_vel, p_des, v_des, S_est,
+                                                           c.xi_dot, gamma, cmd_next))
+
+    return _time_per_sample(next_batch,
+                            lambda *args: controller_run_into(kp, cs, *args, corr, flags),
+                            batches, DEFAULT_WARMUP, batch)
 
 
 def controller_part(repeats: int) -> dict:

@@ -177,8 +177,6 @@ def model_modes(out: Recorder) -> None:
 
 
 def _group_model(out: Recorder) -> None:
-    from scipy.optimize import curve_fit
-
     from estimator_core.model import dynamics as model
     from estimator_core.model.analysis import drives_locked_modes
     from estimator_core.motion.trajectories import default_line
@@ -231,13 +229,31 @@ def _group_model(out: Recorder) -> None:
             "flexrig figures --only model")
 
     out.note("free vibration")
-    cfg = EmulatorConfig(drives="ideal", sensors=clean)
+    f, zeta, f1 = free_vibration_fit()
+    out.add("free_vibration_f_hz", f, "Hz", rel(1e-4, 1e-9), "flexrig figures --only model")
+    out.add("free_vibration_f_rel_error", f / f1 - 1, "", rel(0.0, 5e-5),
+            "flexrig figures --only model")
+    out.add("free_vibration_zeta", zeta, "", rel(0.01, 1e-6), "flexrig figures --only model")
+
+
+def free_vibration_fit(duration_s: float = 40.0) -> tuple[float, float, float]:
+    """Free vibration of the emulated rig (ideal drives, clean sensors, drives held at home)
+    from q_e1 = 0.01: the frequency [Hz] and damping ratio of a damped sinusoid fitted to the
+    middle gauge's curvature (started at the FFT peak, the first second skipped while the
+    higher modes decay), and the first drives-locked eigenfrequency [Hz] it should match."""
+    from scipy.optimize import curve_fit
+
+    from estimator_core.model.analysis import drives_locked_modes
+    from rig_emulator.plant.emulator import EmulatorConfig, RigEmulator, rest_command
+    from rig_emulator.plant.sensors import SensorParameters
+
+    cfg = EmulatorConfig(drives="ideal", sensors=SensorParameters.clean())
     emu = RigEmulator(cfg, np.random.default_rng(0))
     x0 = emu.truth()
     q0 = x0.q.copy()
     q0[2] = 0.01
     emu.reset_state(q0, np.zeros_like(q0), x0.s, np.zeros(2))
-    _, truth = emu.run(np.repeat(rest_command(x0.s)[None], int(round(40.0 / cfg.rig.T)),
+    _, truth = emu.run(np.repeat(rest_command(x0.s)[None], int(round(duration_s / cfg.rig.T)),
                                  axis=0))
     sl = slice(int(round(1.0 / cfg.rig.T)), None, 8)  # skip 1 s: the higher modes decay
     t, y = truth.t[sl], truth.kappa[sl, 1]
@@ -249,11 +265,7 @@ def _group_model(out: Recorder) -> None:
     spec = np.abs(np.fft.rfft((y - y.mean()) * np.hanning(y.size)))
     f_fft = np.fft.rfftfreq(y.size, t[1] - t[0])[np.argmax(spec)]
     p, _ = curve_fit(damped, t, y, p0=[np.ptp(y) / 2, 0.1, f_fft, 0.0, 0.0])
-    out.add("free_vibration_f_hz", p[2], "Hz", rel(1e-4, 1e-9), "flexrig figures --only model")
-    out.add("free_vibration_f_rel_error", p[2] / f1 - 1, "", rel(0.0, 5e-5),
-            "flexrig figures --only model")
-    out.add("free_vibration_zeta", p[1] / (2 * np.pi * p[2]), "", rel(0.01, 1e-6),
-            "flexrig figures --only model")
+    return float(p[2]), float(p[1] / (2 * np.pi * p[2])), f1
 
 
 # ----------------------------------------------------------------------------- Fig. 3

@@ -42,7 +42,7 @@ from server.studies.figure_groups import (  # noqa: F401  (re-exported for the t
 )
 from server.studies.figure_render import documents, render_documents
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 FIGURES_PATH = ROOT / "docs" / "figures.json"
 README_PATH = ROOT / "README.md"
 # the numerical sources the stamp covers besides every .py file of estimator_core and

@@ -34,9 +34,11 @@ Surfaces (one snapshot file each, in this folder; :data:`SURFACES`):
   clients (:mod:`server.protocol`: ``LoopStats``, ``LoopState``, motion summaries, replies,
   ``Event``): per type, each field's annotation and whether it is required.
 
-Not recorded: the keys of the ``--json`` results of the CLI. They are built as plain dicts; a
-snapshot taken from runs would freeze whatever one run printed, so they are snapshotted once
-issue 11 section 1 gives them typed result schemas.
+* ``cli_json.json`` -- the keys of every ``--json`` result of the CLI, with their types and
+  whether they are always there, from the typed result schemas in :mod:`server.cli_results`
+  (``TypedDict`` per command and variant; nothing runs). The CLI checks every result it
+  prints against these schemas, so the snapshot pins what scripts read, not what one run
+  printed.
 
 The rule (:func:`compare`): the snapshot and the current contract are walked together. A key of
 the snapshot missing now is *removed*; a value that differs is *changed* (``enum``,
@@ -459,6 +461,16 @@ def _value_fields(obj: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+# ----------------------------------------------------------------------------- CLI --json
+
+
+def cli_json_contract() -> dict[str, Any]:
+    """The ``--json`` result schemas of every command (``server.cli_results``)."""
+    from server.cli_results import contract
+
+    return contract()
+
+
 # ----------------------------------------------------------------------------- files
 
 
@@ -468,6 +480,7 @@ SURFACES: dict[str, Callable[[], dict[str, Any]]] = {
     "record_csv.json": record_csv_contract,
     "websocket.json": websocket_contract,
     "loop_messages.json": loop_messages_contract,
+    "cli_json.json": cli_json_contract,
 }
 
 

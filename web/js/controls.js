@@ -198,19 +198,21 @@ export class Controls {
   }
 
   // -- gains --------------------------------------------------------------------------------
-  // Bounds are the server's (/api/config gain_bounds, the controller's constants): the
-  // dashboard only checks that a field holds a number and shows the server's 422 errors, one
-  // per field. A slider always shows its box's value (its range widens to show a value outside
-  // the validated box, e.g. one accepted with allow_unstable).
+  // Bounds and units are the server's (/api/config gain_bounds, from estimator_core.tunables;
+  // none here): the dashboard only checks that a field holds a number and shows the server's
+  // 422 errors, one per field. A slider always shows its box's value (its range widens to show
+  // a value outside the validated box, e.g. one accepted with allow_unstable); until the
+  // config has arrived it spans the value alone.
   wireGains() {
+    const field = (num, slider) => ({ num, slider, lo: null, hi: null, unit: "", step: slider ? 0.1 : undefined });
     this.gainFields = {
-      P: { num: "gain-p", slider: "gain-p-slider", lo: 5, hi: 20, unit: "1/s²", step: 0.1 },
-      D: { num: "gain-d", slider: "gain-d-slider", lo: 5, hi: 20, unit: "1/s", step: 0.1 },
-      K: { num: "gain-k", slider: "gain-k-slider", lo: 0, hi: 20, unit: "1/s", step: 0.1 },
-      velocity_error_hz: { num: "gain-velocity-error-hz", lo: 0, hi: 2, unit: "Hz" },
-      acceleration_hz: { num: "gain-acceleration-hz", lo: 0, hi: 2, unit: "Hz" },
-      gauge_hz: { num: "gain-gauge-hz", lo: 0, hi: 2, unit: "Hz" },
-      return_frequency_hz: { num: "gain-return-frequency-hz", lo: 0.05, hi: 5, unit: "Hz" },
+      P: field("gain-p", "gain-p-slider"),
+      D: field("gain-d", "gain-d-slider"),
+      K: field("gain-k", "gain-k-slider"),
+      velocity_error_hz: field("gain-velocity-error-hz"),
+      acceleration_hz: field("gain-acceleration-hz"),
+      gauge_hz: field("gain-gauge-hz"),
+      return_frequency_hz: field("gain-return-frequency-hz"),
     };
     this.gainsInEffect = null; // the last gains the server reported
     for (const [key, f] of Object.entries(this.gainFields)) {
@@ -251,7 +253,9 @@ export class Controls {
       [f.lo, f.hi] = r;
       if (b && typeof b.unit === "string") f.unit = b.unit;
       const num = $(f.num);
-      num.title = `allowed: [${f.lo}, ${f.hi}] ${f.unit}`;
+      num.title = `allowed: [${f.lo}, ${f.hi}] ${f.unit}`.trim();
+      const label = document.querySelector(`label[for="${f.num}"]`);
+      if (label && f.unit && !label.title) label.title = f.unit; // the unit, from the server
       this.syncSlider(key);
     }
   }
@@ -264,18 +268,22 @@ export class Controls {
     const sl = $(f.slider);
     const raw = (num.value ?? "").trim();
     const v = raw === "" ? NaN : Number(raw);
+    const known = f.lo != null && f.hi != null; // the server's range has arrived
     if (!Number.isFinite(v)) {
-      sl.min = String(f.lo);
-      sl.max = String(f.hi);
+      if (known) {
+        sl.min = String(f.lo);
+        sl.max = String(f.hi);
+      }
       sl.disabled = true; // nothing to show: the box holds no number
       return;
     }
     sl.disabled = false;
-    sl.min = String(Math.min(f.lo, v));
-    sl.max = String(Math.max(f.hi, v));
+    sl.min = String(known ? Math.min(f.lo, v) : v);
+    sl.max = String(known ? Math.max(f.hi, v) : v);
     sl.value = String(v);
-    sl.classList.toggle("outside", v < f.lo || v > f.hi);
-    sl.title = v < f.lo || v > f.hi ? `${key} = ${v} lies outside the validated range [${f.lo}, ${f.hi}] ${f.unit}` : "";
+    const outside = known && (v < f.lo || v > f.hi);
+    sl.classList.toggle("outside", outside);
+    sl.title = outside ? `${key} = ${v} lies outside the validated range [${f.lo}, ${f.hi}] ${f.unit}` : "";
   }
 
   gainsNote() {
@@ -331,7 +339,7 @@ export class Controls {
 
   allowedText(key) {
     const f = this.gainFields[key];
-    return f ? ` (allowed: [${f.lo}, ${f.hi}] ${f.unit})` : "";
+    return f && f.lo != null && f.hi != null ? ` (allowed: [${f.lo}, ${f.hi}] ${f.unit})` : "";
   }
 
   async applyGains() {
