@@ -13,7 +13,7 @@ from estimator_core.motion.trajectories import default_line, feedforward
 from estimator_core.params import ParameterError, RigParameters
 from rig_emulator.loop.openloop import feedforward_commands, simulate_open_loop
 from rig_emulator.plant.emulator import EmulatorConfig, RigEmulator, rest_command
-from rig_emulator.plant.sensors import SensorNoise, SensorParameters, sensor_sample
+from rig_emulator.plant.sensors import SensorNoise, SensorParameters, SensorState, sensor_sample
 
 UNDAMPED = RigParameters(zeta_1=0.0)
 CLEAN = SensorParameters.clean()
@@ -157,6 +157,7 @@ def test_sensor_statistics_follow_the_parameters():
     off0 = offset.copy()
     left = np.zeros(3, dtype=np.int64)
     val = np.zeros(3)
+    state = SensorState(offset, left, val)
     n = 200_000  # 50 s
     normals, uniforms = noise.take(n)
     s = np.array([0.1234567891, -0.05])
@@ -164,7 +165,7 @@ def test_sensor_statistics_follow_the_parameters():
     K = np.empty((n, 3))
     OFF = np.empty((n, 3))
     for k in range(n):
-        S[k], K[k] = sensor_sample(s, np.zeros(3), offset, left, val, normals[k], uniforms[k], arr)
+        S[k], K[k] = sensor_sample(s, np.zeros(3), state, normals[k], uniforms[k], arr)
         OFF[k] = offset
     # encoders: 1 um quantisation, ~1 um noise
     assert np.allclose(S / 1e-6, np.round(S / 1e-6), atol=1e-6)

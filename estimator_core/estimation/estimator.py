@@ -14,13 +14,18 @@ import numpy as np
 
 from estimator_core._jit import njit, njit_borrowing
 from estimator_core.estimation.actuator_filter import (
+    ActuatorFilterModel,
     ActuatorFilterParameters,
+    ActuatorWork,
     actuator_filters_step,
     actuator_model,
     make_actuator_work,
 )
 from estimator_core.estimation.dae_ukf import (
     DaeUkfParameters,
+    StepHealth,
+    UkfTuning,
+    UkfWork,
     dae_ukf_step,
     ee_estimate_into,
     make_tuning,
@@ -29,11 +34,13 @@ from estimator_core.estimation.dae_ukf import (
 from estimator_core.model.dynamics import (
     close_constraints,
     curvature_into,
+    input_matrix_into,
+    mass_matrix_into,
     tangent_basis,
     tangent_basis_into,
 )
 from estimator_core.model.kinematics import rigid_angles
-from estimator_core.model.modes import ModalBasis, modal_basis
+from estimator_core.model.modes import ModalBasis, ModelConstants, modal_basis
 from estimator_core.params import ParameterError, RigParameters
 
 
@@ -70,6 +77,25 @@ class EstimatorCounters(NamedTuple):
     cholesky_repairs: int
 
 
+# positions in the counts array (the fields of EstimatorCounters)
+COUNT_STEPS = EstimatorCounters._fields.index("steps")
+COUNT_NEWTON_NONCONVERGED = EstimatorCounters._fields.index("newton_nonconverged")
+COUNT_GAUGE_GATED = EstimatorCounters._fields.index("gauge_gated")
+COUNT_GAUGE_MISSING = EstimatorCounters._fields.index("gauge_missing")
+COUNT_ENCODER_MISSING = EstimatorCounters._fields.index("encoder_missing")
+COUNT_CHOLESKY_REPAIRS = EstimatorCounters._fields.index("cholesky_repairs")
+# positions in the health tuple dae_ukf_step returns (the fields of StepHealth)
+H_RESIDUAL_POSITION = StepHealth._fields.index("residual_position")
+H_RESIDUAL_VELOCITY = StepHealth._fields.index("residual_velocity")
+H_ITERATIONS = StepHealth._fields.index("newton_iterations")
+H_CONVERGED = StepHealth._fields.index("newton_converged")
+H_NIS = StepHealth._fields.index("nis")
+H_ACCEPTED = StepHealth._fields.index("n_accepted")
+H_GATED = StepHealth._fields.index("n_gated")
+H_MISSING = StepHealth._fields.index("n_missing")
+H_REPAIRS = StepHealth._fields.index("repairs")
+
+
 class EstimatorBatch(NamedTuple):
     ee: np.ndarray  # (N, 2)
     ee_vel: np.ndarray
@@ -85,44 +111,93 @@ class EstimatorBatch(NamedTuple):
     n_accepted: np.ndarray  # (N,) int
 
 
-@njit
-def estimator_step(xa, Pa, x, P, b, J, sdd_prev, s_meas, kappa_meas, am, aw, c, t, w,
-                   ee_p, ee_v, ee_cov, kap, counts):
-    """One sample: both actuator filters, the DAE UKF, the end-effector estimate.
+class ActuatorFilterState(NamedTuple):
+    """State of the two actuator filters (Singer model, one per drive)."""
 
-    counts (int64, 6): steps, newton_nonconverged, gauge_gated, gauge_missing,
-    encoder_missing, cholesky_repairs (accumulated). Returns the DAE step's health tuple.
+    x: np.ndarray  # (2, 3) s, s', s'' per drive
+    P: np.ndarray  # (2, 3, 3)
+    work: ActuatorWork
+
+
+class DaeFilterState(NamedTuple):
+    """State of the DAE UKF on the minimal coordinates (8)."""
+
+    x: np.ndarray  # (2f,) [q_hat, q_hat']
+    P: np.ndarray  # (2m + nb, 2m + nb) covariance of [z, b]
+    b: np.ndarray  # (nb,) estimated gauge offsets
+    J: np.ndarray  # (f, m) J_c of the last expansion point
+    sdd_prev: np.ndarray  # (2,) drive accelerations of the previous sample
+    work: UkfWork  # scratch; also holds the step's expansion-point basis and (J^T M J)^{-1}
+
+
+class EstimatorState(NamedTuple):
+    """Explicit state of the estimator block."""
+
+    actuator: ActuatorFilterState
+    dae: DaeFilterState
+    counts: np.ndarray  # (6,) int64, the fields of EstimatorCounters (accumulated)
+
+
+class EstimatorParams(NamedTuple):
+    """Parameters of the estimator's kernels."""
+
+    actuator: ActuatorFilterModel
+    c: ModelConstants  # the estimator's model
+    tuning: UkfTuning
+
+
+@njit
+def estimator_step(state, params, s_meas, kappa_meas, ee_p, ee_v, ee_cov, kap):
+    """One sample on ``state`` (:class:`EstimatorState`): both actuator filters, the DAE UKF,
+    the end-effector estimate (ee_p, ee_v (2,), ee_cov (4, 4)) and the estimated curvature kap.
+
+    Accumulates state.counts (the fields of :class:`EstimatorCounters`). Returns the DAE
+    step's health tuple.
     """
+    act = state.actuator
+    dae = state.dae
+    c = params.c
+    xa = act.x
+    Pa = act.P
+    x = dae.x
+    J = dae.J
+    sdd_prev = dae.sdd_prev
+    w = dae.work
+    counts = state.counts
     w_d = w.rw.d
-    skipped, rep_a = actuator_filters_step(xa, Pa, s_meas, am, aw)
+    skipped, rep_a = actuator_filters_step(xa, Pa, s_meas, params.actuator, act.work)
     s_k = xa[:, 0]  # views: drive position and velocity estimates of this sample
     sd_k = xa[:, 1]
-    health = dae_ukf_step(x, P, b, J, sdd_prev, s_k, sd_k, kappa_meas, c, t, w)
+    health = dae_ukf_step(x, dae.P, dae.b, J, sdd_prev, s_k, sd_k, kappa_meas, c,
+                          params.tuning, w)
     for d in range(2):
         sdd_prev[d] = xa[d, 2]
-    ee_estimate_into(x, P, s_k, sd_k, Pa[:, :2, :2], c, J, w, ee_p, ee_v, ee_cov)
+    ee_estimate_into(x, dae.P, s_k, sd_k, Pa[:, :2, :2], c, J, w, ee_p, ee_v, ee_cov)
     curvature_into(x[:J.shape[0]], c, kap)
     for g in range(kap.shape[0]):
         kap[g] += w_d[g]  # estimated curvature includes the left-out modes' quasi-static part
-    counts[0] += 1
-    if not health[3]:
-        counts[1] += 1
-    counts[2] += health[6]
-    counts[3] += health[7]
-    counts[4] += skipped
-    counts[5] += health[8] + rep_a
+    counts[COUNT_STEPS] += 1
+    if not health[H_CONVERGED]:
+        counts[COUNT_NEWTON_NONCONVERGED] += 1
+    counts[COUNT_GAUGE_GATED] += health[H_GATED]
+    counts[COUNT_GAUGE_MISSING] += health[H_MISSING]
+    counts[COUNT_ENCODER_MISSING] += skipped
+    counts[COUNT_CHOLESKY_REPAIRS] += health[H_REPAIRS] + rep_a
     return health
 
 
 @njit
-def estimator_sample_into(k, xa, Pa, x, P, b, J, sdd_prev, s_meas, kappa_meas, am, aw, c, t, w,
-                          counts, out):
+def estimator_sample_into(k, state, params, s_meas, kappa_meas, out):
     """:func:`estimator_step` on one sample, recorded in row k of ``out``
     (an :class:`EstimatorBatch`). Returns the step's health tuple."""
-    f = J.shape[0]
+    dae = state.dae
+    xa = state.actuator.x
+    x = dae.x
+    b = dae.b
+    f = dae.J.shape[0]
     nb = b.shape[0]
-    h = estimator_step(xa, Pa, x, P, b, J, sdd_prev, s_meas, kappa_meas, am, aw, c, t, w,
-                       out.ee[k], out.ee_vel[k], out.ee_cov[k], out.kappa[k], counts)
+    h = estimator_step(state, params, s_meas, kappa_meas, out.ee[k], out.ee_vel[k],
+                       out.ee_cov[k], out.kappa[k])
     for i in range(nb):
         out.offset[k, i] = b[i]
     for d in range(2):
@@ -131,22 +206,57 @@ def estimator_sample_into(k, xa, Pa, x, P, b, J, sdd_prev, s_meas, kappa_meas, a
     for i in range(f):
         out.q[k, i] = x[i]
         out.qd[k, i] = x[f + i]
-    out.residual[k] = max(h[0], h[1])
-    out.newton_iterations[k] = h[2]
-    out.nis[k] = h[4]
-    out.n_accepted[k] = h[5]
+    out.residual[k] = max(h[H_RESIDUAL_POSITION], h[H_RESIDUAL_VELOCITY])
+    out.newton_iterations[k] = h[H_ITERATIONS]
+    out.nis[k] = h[H_NIS]
+    out.n_accepted[k] = h[H_ACCEPTED]
     return h
 
 
 @njit_borrowing
-def estimator_run_into(xa, Pa, x, P, b, J, sdd_prev, S_meas, K_meas, am, aw, c, t, w, counts,
-                       out):
+def estimator_run_into(state, params, S_meas, K_meas, out):
     """Run the estimator over N samples (S_meas (N, 2), K_meas (N, n_gauges)) into the
     preallocated :class:`EstimatorBatch` ``out``. Allocation-free, without reference counting
     (see :func:`~estimator_core._jit.njit_borrowing`)."""
     for k in range(S_meas.shape[0]):
-        estimator_sample_into(k, xa, Pa, x, P, b, J, sdd_prev, S_meas[k], K_meas[k], am, aw, c,
-                              t, w, counts, out)
+        estimator_sample_into(k, state, params, S_meas[k], K_meas[k], out)
+
+
+@njit
+def first_mode_input_influence(q, Jc, Qc, Rc, Ainv, c, M, B, W, G, gamma):
+    """d q_e1'' / d s'' (2,) of the minimal equations (6) at q into gamma: q'' = J xi'' -
+    Q R^{-T} c'' with xi'' = (J^T M J)^{-1} J^T (f + B s'' + M Q R^{-T} c''), c'' depending on
+    s'' through E = [[1, -1], [0, 0]]. Ainv = (J^T M J)^{-1}; M (f, f), B (f, 2), W (f, 2),
+    G (m, 2) are scratch. The closed loop evaluates it at the estimator's expansion point
+    (:attr:`DaeFilterState.work`), the controller block at the estimate itself."""
+    f = Jc.shape[0]
+    m = Jc.shape[1]
+    mass_matrix_into(q, c, M)
+    input_matrix_into(q, c, B)
+    y00 = 1.0 / Rc[0, 0]
+    y01 = -y00
+    y10 = -Rc[0, 1] * y00 / Rc[1, 1]
+    y11 = -Rc[0, 1] * y01 / Rc[1, 1]
+    for i in range(f):
+        W[i, 0] = Qc[i, 0] * y00 + Qc[i, 1] * y10
+        W[i, 1] = Qc[i, 0] * y01 + Qc[i, 1] * y11
+    for a in range(m):
+        for col in range(2):
+            acc = 0.0
+            for i in range(f):
+                r = B[i, col]
+                for j in range(f):
+                    r += M[i, j] * W[j, col]
+                acc += Jc[i, a] * r
+            G[a, col] = acc
+    for col in range(2):
+        acc = -W[2, col]
+        for a in range(m):
+            xa = 0.0
+            for b in range(m):
+                xa += Ainv[a, b] * G[b, col]
+            acc += Jc[2, a] * xa
+        gamma[col] = acc
 
 
 def allocate_batch(N: int, f: int, n_gauges: int, n_used: int) -> EstimatorBatch:
@@ -169,7 +279,10 @@ def rest_configuration(rig: RigParameters, c, s0: np.ndarray) -> tuple[np.ndarra
 
 
 class Estimator:
-    """Estimator block with explicit state: call :meth:`reset`, then :meth:`step` per sample."""
+    """Estimator block with explicit state: call :meth:`reset`, then :meth:`step` per sample
+    (or :meth:`run` per batch). Its kernel tuples (:attr:`kernel_state`,
+    :attr:`kernel_params`) are what :func:`estimator_run_into` and the closed loop's kernel
+    advance."""
 
     def __init__(self, rig: RigParameters, params: EstimatorParameters | None = None,
                  basis: ModalBasis | None = None):
@@ -180,15 +293,45 @@ class Estimator:
             raise ParameterError(f"estimator sample time must equal the rig's T = {rig.T} s")
         self.basis = basis or modal_basis(rig, p.family, p.n_modes)
         self.c = self.basis.constants
-        self.tuning = make_tuning(p, self.c.C_kappa)
         self.f = p.n_modes + 2
         self.n_used = len(p.used_gauges)
-        self._am = actuator_model(self.params.actuator)
-        self._aw = make_actuator_work()
-        self._w = make_work(self.f, self.n_used, self.c.C_kappa.shape[0])
+        self._params = EstimatorParams(actuator_model(self.params.actuator), self.c,
+                                       make_tuning(p, self.c.C_kappa))
+        self._actuator_work = make_actuator_work()
+        self._dae_work = make_work(self.f, self.n_used, self.c.C_kappa.shape[0])
         self.counts = np.zeros(6, dtype=np.int64)
-        self._initialised = False
+        self._state: EstimatorState | None = None
 
+    # -- kernel interface ----------------------------------------------------------------
+    @property
+    def kernel_state(self) -> EstimatorState:
+        """The state the kernels advance in place (new arrays after each :meth:`reset`)."""
+        if self._state is None:
+            raise RuntimeError("call reset() before stepping the estimator")
+        return self._state
+
+    @property
+    def kernel_params(self) -> EstimatorParams:
+        """The kernels' parameters (a new tuple after :meth:`retune`)."""
+        return self._params
+
+    def allocate_batch(self, n: int) -> EstimatorBatch:
+        return allocate_batch(n, self.f, self.c.C_kappa.shape[0], self.n_used)
+
+    @property
+    def tuning(self) -> UkfTuning:
+        return self._params.tuning
+
+    # the state's arrays (views of kernel_state)
+    xa = property(lambda self: self.kernel_state.actuator.x, doc="(2, 3) s, s', s''")
+    Pa = property(lambda self: self.kernel_state.actuator.P, doc="(2, 3, 3)")
+    x = property(lambda self: self.kernel_state.dae.x, doc="(2f,) [q_hat, q_hat']")
+    P = property(lambda self: self.kernel_state.dae.P, doc="covariance of [z, b]")
+    b = property(lambda self: self.kernel_state.dae.b, doc="(nb,) gauge offsets")
+    J = property(lambda self: self.kernel_state.dae.J, doc="(f, m) J_c")
+    sdd_prev = property(lambda self: self.kernel_state.dae.sdd_prev, doc="(2,)")
+
+    # -- commands ------------------------------------------------------------------------
     def retune(self, params: EstimatorParameters) -> None:
         """New noise settings (Q, R, sigma_m, gate, ...) from the next step on; the state and
         covariances carry on. The model's structure (modes, family, gauges, integrator, sample
@@ -205,7 +348,8 @@ class Estimator:
             raise ParameterError("retune cannot change the actuator filters' sample time")
         tuning = make_tuning(new, self.c.C_kappa)
         am = actuator_model(params.actuator)
-        self.params, self.tuning, self._am = params, tuning, am
+        self.params = params
+        self._params = self._params._replace(actuator=am, tuning=tuning)
 
     def reset(self, s_meas: np.ndarray) -> None:
         """Start at rest, undeformed, at the measured drive positions."""
@@ -213,27 +357,27 @@ class Estimator:
         if not np.all(np.isfinite(s0)):
             raise ValueError("the estimator needs finite encoder readings to start")
         q, qd = rest_configuration(self.rig, self.c, s0)
-        self.xa = np.zeros((2, 3))
-        self.xa[:, 0] = s0
-        self.Pa = np.repeat(self.params.actuator.initial_covariance()[None], 2, axis=0)
-        self.x = np.concatenate([q, qd])
-        self.P = np.ascontiguousarray(self.params.dae.initial_covariance())
-        self.b = np.zeros(self.n_used)
-        self.J = np.ascontiguousarray(tangent_basis(q, self.c)[1])
-        self.sdd_prev = np.zeros(2)
+        xa = np.zeros((2, 3))
+        xa[:, 0] = s0
+        Pa = np.repeat(self.params.actuator.initial_covariance()[None], 2, axis=0)
+        x = np.concatenate([q, qd])
+        P = np.ascontiguousarray(self.params.dae.initial_covariance())
+        J = np.ascontiguousarray(tangent_basis(q, self.c)[1])
         self.counts[:] = 0
-        self._initialised = True
-        w = self._w
+        w = self._dae_work
+        self._state = EstimatorState(
+            ActuatorFilterState(xa, Pa, self._actuator_work),
+            DaeFilterState(x, P, np.zeros(self.n_used), J, np.zeros(2), w), self.counts)
         w.rw.d[:] = 0.0  # no left-out-mode correction before the first step
         w.rw.d_tip[:] = 0.0
         tangent_basis_into(q, self.c, w.Ct, w.Qf, w.Rc, w.vf)
         ee, ev, cov = np.empty(2), np.empty(2), np.empty((4, 4))
-        ee_estimate_into(self.x, self.P, s0, np.zeros(2), self.Pa[:, :2, :2], self.c, self.J, w,
-                         ee, ev, cov)
+        ee_estimate_into(x, P, s0, np.zeros(2), Pa[:, :2, :2], self.c, J, w, ee, ev, cov)
         self.initial_ee, self.initial_ee_vel, self.initial_ee_cov = ee, ev, cov
 
+    # -- stepping ------------------------------------------------------------------------
     def _check(self, s_meas, kappa_meas):
-        if not self._initialised:
+        if self._state is None:
             raise RuntimeError("call reset() before stepping the estimator")
         s = np.ascontiguousarray(s_meas, dtype=float)
         k = np.ascontiguousarray(kappa_meas, dtype=float)
@@ -245,13 +389,13 @@ class Estimator:
             raise ValueError(f"expected s (2,) and kappa ({self.c.C_kappa.shape[0]},), "
                              f"got {s.shape} and {k.shape}")
         ee, ev, cov, kap = np.empty(2), np.empty(2), np.empty((4, 4)), np.empty(k.size)
-        h = estimator_step(self.xa, self.Pa, self.x, self.P, self.b, self.J, self.sdd_prev, s,
-                           k, self._am, self._aw, self.c, self.tuning, self._w, ee, ev, cov,
-                           kap, self.counts)
+        h = StepHealth(*estimator_step(self._state, self._params, s, k, ee, ev, cov, kap))
         f = self.f
         return EstimatorOutput(ee, ev, cov, kap, self.b.copy(), self.xa.copy(),
-                               self.x[:f].copy(), self.x[f:].copy(), max(h[0], h[1]), int(h[2]),
-                               bool(h[3]), float(h[4]), int(h[5]))
+                               self.x[:f].copy(), self.x[f:].copy(),
+                               max(h.residual_position, h.residual_velocity),
+                               int(h.newton_iterations), bool(h.newton_converged), float(h.nis),
+                               int(h.n_accepted))
 
     def run(self, S_meas: np.ndarray, K_meas: np.ndarray) -> EstimatorBatch:
         """Run over N samples at once (same results as N calls of :meth:`step`)."""
@@ -259,10 +403,8 @@ class Estimator:
         if S.ndim != 2 or S.shape[1] != 2 or K.shape != (S.shape[0], self.c.C_kappa.shape[0]):
             raise ValueError(f"expected S (N, 2) and K (N, {self.c.C_kappa.shape[0]}), "
                              f"got {S.shape} and {K.shape}")
-        out = allocate_batch(S.shape[0], self.f, K.shape[1], self.n_used)
-        estimator_run_into(self.xa, self.Pa, self.x, self.P, self.b, self.J, self.sdd_prev,
-                           S, K, self._am, self._aw, self.c, self.tuning, self._w, self.counts,
-                           out)
+        out = self.allocate_batch(S.shape[0])
+        estimator_run_into(self._state, self._params, S, K, out)
         return out
 
     @property

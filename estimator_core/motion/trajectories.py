@@ -400,6 +400,88 @@ class HoldTrajectory(_Timed):
                 np.zeros((n, 2)))
 
 
+STOP_MIN_S = 0.05  # s, shortest and longest stop of a StoppingTrajectory
+STOP_MAX_S = 5.0
+
+
+def _smoothstep(u):
+    """10u^3 - 15u^4 + 6u^5 and its first two derivatives, u clipped to [0, 1]."""
+    u = np.clip(u, 0.0, 1.0)
+    return (u ** 3 * (10.0 - 15.0 * u + 6.0 * u * u), 30.0 * u * u * (1.0 - u) ** 2,
+            60.0 * u * (1.0 - u) * (1.0 - 2.0 * u))
+
+
+@dataclass(frozen=True, eq=False)
+class StoppingTrajectory:
+    """``base`` from its time ``t0`` on, with its clock slowed to a halt: base time
+    t0 + sigma(t), sigma' = 1 - smoothstep(t / duration), so sigma(duration) = duration / 2.
+    Position, velocity (x sigma') and acceleration (x sigma'^2 plus the path velocity x
+    sigma'') are continuous with the base at t = 0, and zero velocity and acceleration from
+    t = duration on. The points are the base's own (already validated) path points."""
+
+    base: Trajectory
+    t0: float
+    duration: float
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.duration, (int, float)) and math.isfinite(self.duration)
+                and STOP_MIN_S <= self.duration <= STOP_MAX_S):
+            raise ValueError(f"stop duration must be in [{STOP_MIN_S:g}, {STOP_MAX_S:g}] s, "
+                             f"got {self.duration!r}")
+        if not (math.isfinite(self.t0) and 0.0 <= self.t0 <= self.base.total_duration + 1e-9):
+            raise ValueError(f"stop time t0 = {self.t0!r} is outside the base trajectory")
+
+    def _sigma(self, t):
+        tau = np.asarray(t, dtype=float)
+        d = self.duration
+        u = np.clip(tau / d, 0.0, 1.0)
+        # sigma = integral of (1 - S(u)) d t, S = 10u^3 - 15u^4 + 6u^5
+        integral_s = d * u ** 4 * (2.5 - 3.0 * u + u * u)
+        sigma = np.where(tau < d, tau - integral_s, 0.5 * d)
+        S, Sp, _ = _smoothstep(u)
+        rate = np.where(tau < d, 1.0 - S, 0.0)
+        rate_d = np.where(tau < d, -Sp / d, 0.0)
+        return sigma, rate, rate_d
+
+    @property
+    def total_duration(self) -> float:
+        return float(self.duration)
+
+    @property
+    def motion_start(self) -> float:
+        return 0.0
+
+    @property
+    def motion_end(self) -> float:
+        return float(self.duration)
+
+    @property
+    def start_point(self) -> np.ndarray:
+        return np.asarray(self.base.sample(np.array([self.t0]))[0][0])
+
+    @property
+    def end_point(self) -> np.ndarray:
+        return np.asarray(self.base.sample(np.array([self._end_time]))[0][0])
+
+    @property
+    def _end_time(self) -> float:
+        return min(self.t0 + 0.5 * self.duration, float(self.base.total_duration))
+
+    def sample(self, t):
+        sigma, rate, rate_d = self._sigma(t)
+        tb = np.minimum(self.t0 + sigma, float(self.base.total_duration))
+        past = (self.t0 + sigma) >= float(self.base.total_duration)
+        pos, vel, acc = self.base.sample(tb)
+        r = np.where(past, 0.0, rate)[..., None]
+        rd = np.where(past, 0.0, rate_d)[..., None]
+        return pos, vel * r, acc * r * r + vel * rd
+
+    def path_point(self, p):
+        q = np.asarray(p, dtype=float)
+        t = self.t0 + q * (self._end_time - self.t0)
+        return self.base.sample(np.atleast_1d(t))[0].reshape(*q.shape, 2)
+
+
 def default_line() -> LineTrajectory:
     """Reference line (0.40, 0.80) -> (0.55, 0.70) m in 0.5 s with 1 s holds."""
     return LineTrajectory(start=(0.40, 0.80), end=(0.55, 0.70), duration=0.5)

@@ -18,42 +18,42 @@ real-time service drive with the same kernels.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
 import numpy as np
 
-from estimator_core._jit import njit, njit_borrowing
-from estimator_core.control.controller import FLAG_NONFINITE as FLAG_NONF
-from estimator_core.control.controller import FLAG_SATURATED as FLAG_SAT
-from estimator_core.control.controller import FLAG_SINGULAR as FLAG_SING
+from estimator_core._jit import njit_borrowing
 from estimator_core.control.controller import (
+    _ALIM,
+    _STROKE,
+    _VLIM,
     ControllerParameters,
     controller_step,
     kernel_params,
     make_controller_state,
     mode_switches,
 )
+from estimator_core.control.controller import FLAG_NONFINITE as FLAG_NONF
+from estimator_core.control.controller import FLAG_SATURATED as FLAG_SAT
+from estimator_core.control.controller import FLAG_SINGULAR as FLAG_SING
 from estimator_core.control.filters import first_order_step, model_compensator
 from estimator_core.estimation.estimator import (
     Estimator,
     EstimatorBatch,
     EstimatorParameters,
-    allocate_batch,
     estimator_sample_into,
+    first_mode_input_influence,
 )
-from estimator_core.model.dynamics import input_matrix_into, mass_matrix_into
 from estimator_core.model.kinematics import feedthrough_table
 from estimator_core.motion.shaping import SHAPER_KINDS, Shaper, model_shaper, shaped
-from estimator_core.motion.trajectories import Trajectory, feedforward
+from estimator_core.motion.trajectories import StoppingTrajectory, Trajectory, feedforward
 from rig_emulator.loop.openloop import OpenLoopRun, feedforward_commands, held_commands
 from rig_emulator.plant.emulator import (
     EmulatorBatch,
     EmulatorConfig,
     RigEmulator,
-    allocate_emulator_batch,
     emulate_sample_into,
 )
 from rig_emulator.plant.sensors import SensorParameters
@@ -62,7 +62,8 @@ FLAG_FAULT = 8  # a non-finite command was replaced by the feedforward
 
 
 class LoopWork(NamedTuple):
-    """Scratch of the closed-loop kernel."""
+    """Scratch of the closed-loop kernel, and the high-pass of the gauge readings the
+    estimator gets (its coefficients and state)."""
 
     M: np.ndarray  # (f, f)
     B: np.ndarray  # (f, 2)
@@ -73,6 +74,16 @@ class LoopWork(NamedTuple):
     kappa: np.ndarray  # (n_gauges,) gauge readings after the gauge high-pass
     gauge_hp: np.ndarray  # (3,) coefficients of the gauge high-pass
     gauge_state: np.ndarray  # (n_gauges, 1)
+
+
+class LoopReference(NamedTuple):
+    """What the loop follows over a batch of N samples."""
+
+    ff_cmd: np.ndarray  # (N, 3, 2) feedforward command of sample k
+    ff_next: np.ndarray  # (N, 3, 2) ... of sample k + 1 (the controller's limits)
+    p_des: np.ndarray  # (N, 2) desired end-effector position at t_{k+1}
+    v_des: np.ndarray  # (N, 2) ... velocity
+    xi_ref: np.ndarray  # (N,) planned first elastic velocity (zero without a shaper)
 
 
 class ControlBatch(NamedTuple):
@@ -89,58 +100,26 @@ def allocate_control_batch(N: int) -> ControlBatch:
                         np.empty(N))
 
 
-@njit
-def first_mode_input_influence(q, Jc, Qc, Rc, Ainv, c, M, B, W, G, gamma):
-    """d q_e1'' / d s'' (2,) of the minimal equations (6) at q: q'' = J xi'' - Q R^{-T} c''
-    with xi'' = (J^T M J)^{-1} J^T (f + B s'' + M Q R^{-T} c''), c'' depending on s'' through
-    E = [[1, -1], [0, 0]]."""
-    f = Jc.shape[0]
-    m = Jc.shape[1]
-    mass_matrix_into(q, c, M)
-    input_matrix_into(q, c, B)
-    y00 = 1.0 / Rc[0, 0]
-    y01 = -y00
-    y10 = -Rc[0, 1] * y00 / Rc[1, 1]
-    y11 = -Rc[0, 1] * y01 / Rc[1, 1]
-    for i in range(f):
-        W[i, 0] = Qc[i, 0] * y00 + Qc[i, 1] * y10
-        W[i, 1] = Qc[i, 0] * y01 + Qc[i, 1] * y11
-    for a in range(m):
-        for col in range(2):
-            acc = 0.0
-            for i in range(f):
-                r = B[i, col]
-                for j in range(f):
-                    r += M[i, j] * W[j, col]
-                acc += Jc[i, a] * r
-            G[a, col] = acc
-    for col in range(2):
-        acc = -W[2, col]
-        for a in range(m):
-            xa = 0.0
-            for b in range(m):
-                xa += Ainv[a, b] * G[b, col]
-            acc += Jc[2, a] * xa
-        gamma[col] = acc
-
-
 @njit_borrowing
-def closed_loop_batch_into(x, normals, uniforms, offset, out_left, out_val, sensor_p, h, n_sub,
-                           drive_mode, drive, c_rig, newton_iter, tol, ew,
-                           xa, Pa, xe, P, b, J, sdd_prev, am, aw, c_est, tun, uw, counts,
-                           kp, cs, lw, ff_cmd, ff_next, p_des, v_des, xi_ref, emu_out,
+def closed_loop_batch_into(emu, emu_p, est, est_p, cs, kp, lw, ref, normals, uniforms, emu_out,
                            est_out, ctl_out):
-    """N closed-loop samples (see the module docstring). ff_cmd (N, 3, 2) feedforward of
-    samples k, ff_next (N, 3, 2) of samples k+1, p_des, v_des (N, 2) desired end-effector
-    motion at t_{k+1} (the controller's reference), xi_ref (N,) the planned first elastic
-    velocity (zero without a shaper). Outputs: emulator, estimator and controller batches.
+    """N = len(ref.ff_cmd) closed-loop samples (see the module docstring) on the blocks'
+    states, advanced in place: ``emu`` (:class:`EmulatorState`, parameters ``emu_p``), ``est``
+    (:class:`EstimatorState`, ``est_p``), ``cs`` (:class:`ControllerState`, ``kp``), the loop's
+    own ``lw`` (:class:`LoopWork`); ``ref`` the :class:`LoopReference`, ``normals``,
+    ``uniforms`` the sensor noise rows. Outputs: emulator, estimator and controller batches.
     Returns the number of unconverged emulator closures."""
+    dae = est.dae
+    uw = dae.work
+    xe = dae.x
+    J = dae.J
     f = J.shape[0]
     bad = 0
     cmd = lw.cmd
-    limits_a = kp.values[4]
-    limits_v = kp.values[5]
-    stroke = kp.values[6]
+    limits_a = kp.values[_ALIM]
+    limits_v = kp.values[_VLIM]
+    stroke = kp.values[_STROKE]
+    ff_cmd = ref.ff_cmd
     for k in range(ff_cmd.shape[0]):
         fault = 0
         for i in range(2):
@@ -156,24 +135,19 @@ def closed_loop_batch_into(x, normals, uniforms, offset, out_left, out_val, sens
         for r in range(3):
             for i in range(2):
                 ctl_out.cmd[k, r, i] = cmd[r, i]
-        if not emulate_sample_into(x, cmd, normals[k], uniforms[k], offset, out_left, out_val,
-                                   sensor_p, h, n_sub, drive_mode, drive, c_rig, newton_iter,
-                                   tol, ew, k, emu_out.q, emu_out.qd, emu_out.s, emu_out.sd,
-                                   emu_out.sdd, emu_out.force, emu_out.ee, emu_out.ee_vel,
-                                   emu_out.kappa, emu_out.work, emu_out.residual,
-                                   emu_out.s_meas, emu_out.kappa_meas):
+        if not emulate_sample_into(emu, emu_p, cmd, normals[k], uniforms[k], k, emu_out):
             bad += 1
         kap = lw.kappa
         for g in range(kap.shape[0]):
             kap[g] = first_order_step(lw.gauge_hp, lw.gauge_state[g], emu_out.kappa_meas[k, g])
-        estimator_sample_into(k, xa, Pa, xe, P, b, J, sdd_prev, emu_out.s_meas[k], kap, am, aw,
-                              c_est, tun, uw, counts, est_out)
-        first_mode_input_influence(xe[:f], J, uw.Qf[:, :2], uw.Rc, uw.rw.Ainv, c_est, lw.M,
+        estimator_sample_into(k, est, est_p, emu_out.s_meas[k], kap, est_out)
+        first_mode_input_influence(xe[:f], J, uw.Qf[:, :2], uw.Rc, uw.rw.Ainv, est_p.c, lw.M,
                                    lw.B, lw.W, lw.G, lw.gamma)
-        xi_dot = xe[f + 2] - xi_ref[k]
+        xi_dot = xe[f + 2] - ref.xi_ref[k]
         ctl_out.xi_dot[k] = xi_dot
-        flags = controller_step(kp, cs, est_out.ee[k], est_out.ee_vel[k], p_des[k], v_des[k],
-                                xa[:, 0], xi_dot, lw.gamma, ff_next[k])
+        flags = controller_step(kp, cs, est_out.ee[k], est_out.ee_vel[k], ref.p_des[k],
+                                ref.v_des[k], est.actuator.x[:, 0], xi_dot, lw.gamma,
+                                ref.ff_next[k])
         for r in range(3):
             for i in range(2):
                 ctl_out.corr[k, r, i] = cs.corr[r, i]
@@ -264,88 +238,6 @@ def plan_trajectory(config: ClosedLoopConfig, basis, trajectory: Trajectory,
     reference = planned_response(config, basis, traj, ff) if kind != "none" else None
     return TrajectoryPlan(trajectory=trajectory, commanded=traj, ff=ff, table=table,
                           reference=reference, shaper=kind)
-
-
-def _smoothstep(u):
-    """10u^3 - 15u^4 + 6u^5 and its first two derivatives, u clipped to [0, 1]."""
-    u = np.clip(u, 0.0, 1.0)
-    return (u ** 3 * (10.0 - 15.0 * u + 6.0 * u * u), 30.0 * u * u * (1.0 - u) ** 2,
-            60.0 * u * (1.0 - u) * (1.0 - 2.0 * u))
-
-
-@dataclass(frozen=True, eq=False)
-class StoppingTrajectory:
-    """``base`` from its time ``t0`` on, with its clock slowed to a halt: base time
-    t0 + sigma(t), sigma' = 1 - smoothstep(t / duration), so sigma(duration) = duration / 2.
-    Position, velocity (x sigma') and acceleration (x sigma'^2 plus the path velocity x
-    sigma'') are continuous with the base at t = 0, and zero velocity and acceleration from
-    t = duration on. The points are the base's own (already validated) path points."""
-
-    base: Trajectory
-    t0: float
-    duration: float
-
-    def __post_init__(self) -> None:
-        if not (isinstance(self.duration, (int, float)) and math.isfinite(self.duration)
-                and STOP_MIN_S <= self.duration <= STOP_MAX_S):
-            raise ValueError(f"stop duration must be in [{STOP_MIN_S:g}, {STOP_MAX_S:g}] s, "
-                             f"got {self.duration!r}")
-        if not (math.isfinite(self.t0) and 0.0 <= self.t0 <= self.base.total_duration + 1e-9):
-            raise ValueError(f"stop time t0 = {self.t0!r} is outside the base trajectory")
-
-    def _sigma(self, t):
-        tau = np.asarray(t, dtype=float)
-        d = self.duration
-        u = np.clip(tau / d, 0.0, 1.0)
-        # sigma = integral of (1 - S(u)) d t, S = 10u^3 - 15u^4 + 6u^5
-        integral_s = d * u ** 4 * (2.5 - 3.0 * u + u * u)
-        sigma = np.where(tau < d, tau - integral_s, 0.5 * d)
-        S, Sp, _ = _smoothstep(u)
-        rate = np.where(tau < d, 1.0 - S, 0.0)
-        rate_d = np.where(tau < d, -Sp / d, 0.0)
-        return sigma, rate, rate_d
-
-    @property
-    def total_duration(self) -> float:
-        return float(self.duration)
-
-    @property
-    def motion_start(self) -> float:
-        return 0.0
-
-    @property
-    def motion_end(self) -> float:
-        return float(self.duration)
-
-    @property
-    def start_point(self) -> np.ndarray:
-        return np.asarray(self.base.sample(np.array([self.t0]))[0][0])
-
-    @property
-    def end_point(self) -> np.ndarray:
-        return np.asarray(self.base.sample(np.array([self._end_time]))[0][0])
-
-    @property
-    def _end_time(self) -> float:
-        return min(self.t0 + 0.5 * self.duration, float(self.base.total_duration))
-
-    def sample(self, t):
-        sigma, rate, rate_d = self._sigma(t)
-        tb = np.minimum(self.t0 + sigma, float(self.base.total_duration))
-        past = (self.t0 + sigma) >= float(self.base.total_duration)
-        pos, vel, acc = self.base.sample(tb)
-        r = np.where(past, 0.0, rate)[..., None]
-        rd = np.where(past, 0.0, rate_d)[..., None]
-        return pos, vel * r, acc * r * r + vel * rd
-
-    def path_point(self, p):
-        q = np.asarray(p, dtype=float)
-        t = self.t0 + q * (self._end_time - self.t0)
-        return self.base.sample(np.atleast_1d(t))[0].reshape(*q.shape, 2)
-
-
-STOP_MIN_S = 0.05
-STOP_MAX_S = 5.0
 
 
 class ClosedLoop:
@@ -441,6 +333,11 @@ class ClosedLoop:
         return self.commit(self.prepare(trajectory))
 
     @property
+    def plan(self) -> TrajectoryPlan | None:
+        """The committed plan (None before :meth:`start` or :meth:`commit`)."""
+        return self._plan
+
+    @property
     def feedforward_time(self) -> float:
         """Time [s] into the committed plan's feedforward of the next sample."""
         return self._k_ff * self.rig.T
@@ -493,22 +390,16 @@ class ClosedLoop:
             p_ref = np.ascontiguousarray(np.where(within[:, None], ee[idx[1:]], p_des))
             v_ref = np.ascontiguousarray(np.where(within[:, None], ev[idx[1:]], 0.0))
             xi_ref = np.ascontiguousarray(np.where(within, xi[idx[1:]], 0.0))
-        emu, est, cs = self.emulator, self.estimator, self.state
-        normals, uniforms = emu._noise.take(n)
-        f_rig = emu.c.phi_J.shape[0] + 2
-        emu_out = allocate_emulator_batch(n, f_rig, emu.c.C_kappa.shape[0])
-        est_out = allocate_batch(n, est.f, est.c.C_kappa.shape[0], est.n_used)
+        emu, est = self.emulator, self.estimator
+        normals, uniforms = emu.take_noise(n)
+        emu_out = emu.allocate_batch(n)
+        est_out = est.allocate_batch(n)
         ctl_out = allocate_control_batch(n)
-        x = emu._x
-        cfg = emu.config
-        bad = closed_loop_batch_into(
-            x, normals, uniforms, emu._offset, emu._out_left, emu._out_val, emu._sensor_p,
-            emu.T / emu.substeps, emu.substeps, emu._drive_mode, emu._drive, emu.c,
-            cfg.newton_iterations, cfg.closure_tolerance, emu._work,
-            est.xa, est.Pa, est.x, est.P, est.b, est.J, est.sdd_prev, est._am, est._aw, est.c,
-            est.tuning, est._w, est.counts, self._kp, cs, self._lw, ff_cmd, ff_next, p_ref,
-            v_ref, xi_ref, emu_out, est_out, ctl_out)
-        emu._k += n
+        ref = LoopReference(ff_cmd, ff_next, p_ref, v_ref, xi_ref)
+        bad = closed_loop_batch_into(emu.kernel_state, emu.kernel_params, est.kernel_state,
+                                     est.kernel_params, self.state, self._kp, self._lw, ref,
+                                     normals, uniforms, emu_out, est_out, ctl_out)
+        emu.commit_batch(n)
         self.newton_nonconverged += int(bad)
         self._k_ff += n
         return emu_out, est_out, ctl_out, p_des, v_des
@@ -605,7 +496,7 @@ def simulate_closed_loop(trajectory: Trajectory, config: ClosedLoopConfig,
         raise ValueError(f"extra_hold must be finite and >= 0 s, got {extra_hold!r}")
     loop = ClosedLoop(config, rng, tuple(np.asarray(trajectory.start_point, dtype=float)))
     traj = loop.start(trajectory)
-    ff = loop._ff
+    ff = loop.plan.ff
     n_traj = ff.t.size - 1
     n_total = n_traj + int(round(extra_hold / loop.rig.T))
     emu, est = loop.emulator, loop.estimator
@@ -642,7 +533,8 @@ def simulate_closed_loop(trajectory: Trajectory, config: ClosedLoopConfig,
         residual=np.concatenate([[truth0.residual], e.residual]),
         newton_nonconverged=loop.newton_nonconverged,
         work=np.concatenate([[0.0], e.work]),
-        drive_force=first(e.force[0] if n_traj else np.zeros(2), e.force), wall_s=wall)
+        drive_force=first(e.drive_force[0] if n_traj else np.zeros(2), e.drive_force),
+        wall_s=wall)
     return ClosedLoopRun(
         config=config, trajectory=traj, base_trajectory=trajectory, open_run=open_run,
         estimates=s, estimator_counters=est.counters._asdict(),
@@ -870,22 +762,3 @@ def gain_box_points(mode: str) -> list[ControllerParameters]:
     if mode == "paper+damping":
         points += [replace(base, K=k) for k in (K_BOUNDS[0], K_BOUNDS[1])]
     return points
-
-
-def rest_box_check(mode: str, seeds=REST_SEEDS, duration_s: float = REST_DURATION_S,
-                   points: list[ControllerParameters] | None = None,
-                   config: ClosedLoopConfig | None = None) -> list[dict]:
-    """:func:`rest_check` at every :func:`gain_box_points` point (or ``points``) and seed:
-    one row per point with the largest error over the seeds."""
-    base = ClosedLoopConfig() if config is None else config
-    rows = []
-    for params in (gain_box_points(mode) if points is None else points):
-        cfg = replace(base, controller=params, mode=mode)
-        checks = [rest_check(cfg, s, duration_s) for s in seeds]
-        rows.append({"mode": mode, "P": params.P, "D": params.D, "K": params.K,
-                     "seeds": [c.seed for c in checks], "duration_s": duration_s,
-                     "max_error_mm": max(c.max_error_mm for c in checks),
-                     "growth_ratio": max(c.growth_ratio for c in checks),
-                     "saturated_samples": sum(c.saturated_samples for c in checks),
-                     "stable": all(c.stable for c in checks)})
-    return rows

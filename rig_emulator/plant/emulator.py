@@ -29,12 +29,34 @@ from estimator_core.model.dynamics import (
     tangent_basis,
 )
 from estimator_core.model.kinematics import inverse_kinematics, rigid_angles
-from estimator_core.model.modes import MAX_MODES, MODE_FAMILIES, ModalBasis, modal_basis
+from estimator_core.model.modes import (
+    MAX_MODES,
+    MODE_FAMILIES,
+    ModalBasis,
+    ModelConstants,
+    modal_basis,
+)
 from estimator_core.params import HOME_POSE, ParameterError, RigParameters
-from rig_emulator.plant.kernels import IDEAL, SERVO, make_workspace, rk4_step
+from rig_emulator.plant.kernels import (
+    DRIVE_COULOMB,
+    DRIVE_MASS,
+    DRIVE_OMEGA_IDEAL,
+    DRIVE_OMEGA_S,
+    DRIVE_V_EPS,
+    DRIVE_VISCOUS,
+    DRIVE_ZETA_IDEAL,
+    DRIVE_ZETA_S,
+    IDEAL,
+    N_DRIVE_PARAMETERS,
+    SERVO,
+    Workspace,
+    make_workspace,
+    rk4_step,
+)
 from rig_emulator.plant.sensors import (
     SensorNoise,
     SensorParameters,
+    SensorState,
     sensor_sample,
     sensor_sample_into,
 )
@@ -103,38 +125,39 @@ class Measurement(NamedTuple):
     kappa: np.ndarray  # (n_gauges,)
 
 
-class Truth(NamedTuple):
-    """The emulator's exact state at the same instant (monitoring only)."""
+class EmulatorBatch(NamedTuple):
+    """Per-sample outputs of :func:`emulate_batch_into` (after each sample). Its truth fields
+    (all but the last two) are the one field list of :class:`TruthBatch` and :class:`Truth`."""
 
-    t: float
-    q: np.ndarray
-    qd: np.ndarray
-    s: np.ndarray
-    sd: np.ndarray
-    ee: np.ndarray
-    ee_vel: np.ndarray
-    kappa: np.ndarray
-    drive_acc: np.ndarray  # s'' during the last sample (at its start)
-    drive_force: np.ndarray  # F_mech during the last sample (at its start)
-    work: float  # work the drives did on the mechanism since reset [J]
-    energy: float  # mechanical energy (kinetic + elastic) [J]
-    residual: float  # max constraint residual after closure (position and velocity)
+    q: np.ndarray  # (N, f) generalised coordinates [alpha_1, alpha_2, q_e]
+    qd: np.ndarray  # (N, f)
+    s: np.ndarray  # (N, 2) drive positions
+    sd: np.ndarray  # (N, 2)
+    ee: np.ndarray  # (N, 2) end-effector position
+    ee_vel: np.ndarray  # (N, 2)
+    kappa: np.ndarray  # (N, n_gauges) true curvature
+    drive_acc: np.ndarray  # (N, 2) s'' during the sample (at its start)
+    drive_force: np.ndarray  # (N, 2) F_mech during the sample (at its start)
+    work: np.ndarray  # (N,) work the drives did on the mechanism since reset [J]
+    residual: np.ndarray  # (N,) max constraint residual after closure (position and velocity)
+    s_meas: np.ndarray  # (N, 2)
+    kappa_meas: np.ndarray  # (N, n_gauges)
 
 
-class TruthBatch(NamedTuple):
-    t: np.ndarray
-    q: np.ndarray
-    qd: np.ndarray
-    s: np.ndarray
-    sd: np.ndarray
-    ee: np.ndarray
-    ee_vel: np.ndarray
-    kappa: np.ndarray
-    drive_acc: np.ndarray
-    drive_force: np.ndarray
-    work: np.ndarray
-    residual: np.ndarray
-    newton_nonconverged: int
+TRUTH_FIELDS = EmulatorBatch._fields[:-2]
+_TRUTH_SCALARS = ("work", "residual")
+
+TruthBatch = NamedTuple("TruthBatch", [("t", np.ndarray),
+                                       *((name, np.ndarray) for name in TRUTH_FIELDS),
+                                       ("newton_nonconverged", int)])
+TruthBatch.__doc__ = "The truth fields of :class:`EmulatorBatch` with the sample times."
+
+Truth = NamedTuple("Truth", [("t", float),
+                             *((name, float if name in _TRUTH_SCALARS else np.ndarray)
+                               for name in TRUTH_FIELDS),
+                             ("energy", float)])
+Truth.__doc__ = ("The emulator's exact state at one instant (monitoring only): a row of "
+                 ":class:`TruthBatch` and the mechanical energy (kinetic + elastic) [J].")
 
 
 class MeasurementBatch(NamedTuple):
@@ -143,77 +166,94 @@ class MeasurementBatch(NamedTuple):
     kappa: np.ndarray
 
 
-class EmulatorBatch(NamedTuple):
-    """Per-sample outputs of :func:`emulate_batch_into` (after each sample)."""
-
-    q: np.ndarray  # (N, f)
-    qd: np.ndarray  # (N, f)
-    s: np.ndarray  # (N, 2)
-    sd: np.ndarray  # (N, 2)
-    sdd: np.ndarray  # (N, 2) drive acceleration at the start of the sample
-    force: np.ndarray  # (N, 2) F_mech at the start of the sample
-    ee: np.ndarray  # (N, 2)
-    ee_vel: np.ndarray  # (N, 2)
-    kappa: np.ndarray  # (N, n_gauges) true curvature
-    work: np.ndarray  # (N,) drive work so far
-    residual: np.ndarray  # (N,) constraint residual after closure
-    s_meas: np.ndarray  # (N, 2)
-    kappa_meas: np.ndarray  # (N, n_gauges)
-
-
 def allocate_emulator_batch(N: int, f: int, n_gauges: int) -> EmulatorBatch:
-    return EmulatorBatch(np.empty((N, f)), np.empty((N, f)), np.empty((N, 2)), np.empty((N, 2)),
-                         np.empty((N, 2)), np.empty((N, 2)), np.empty((N, 2)), np.empty((N, 2)),
-                         np.empty((N, n_gauges)), np.empty(N), np.empty(N), np.empty((N, 2)),
-                         np.empty((N, n_gauges)))
+    """Uninitialised output arrays of :func:`emulate_batch_into` for N samples."""
+    e = np.empty
+    return EmulatorBatch(q=e((N, f)), qd=e((N, f)), s=e((N, 2)), sd=e((N, 2)), ee=e((N, 2)),
+                         ee_vel=e((N, 2)), kappa=e((N, n_gauges)), drive_acc=e((N, 2)),
+                         drive_force=e((N, 2)), work=e(N), residual=e(N), s_meas=e((N, 2)),
+                         kappa_meas=e((N, n_gauges)))
+
+
+class EmulatorState(NamedTuple):
+    """Explicit state of the emulated rig block between samples."""
+
+    x: np.ndarray  # (2f + 5,) [q, q', s, s', W] (see rig_emulator.plant.kernels)
+    sensors: SensorState
+    work: Workspace  # integration scratch; s'' and F_mech at the last sample's start
+
+
+class EmulatorParams(NamedTuple):
+    """Parameters of the emulated rig's kernels."""
+
+    c: ModelConstants  # the truth model's constants
+    sensor_p: np.ndarray  # (9,) SensorParameters.as_array (indices SP_*)
+    drive: np.ndarray  # (8,) drive parameters (indices DRIVE_*)
+    drive_mode: int  # SERVO or IDEAL
+    h: float  # RK4 sub-step [s]
+    n_sub: int  # sub-steps per sample
+    newton_iter: int  # Newton iterations of the constraint closure
+    tol: float  # closure tolerance
+
+
+def drive_parameters(config: EmulatorConfig) -> np.ndarray:
+    """The drive parameter vector of :func:`rig_emulator.plant.kernels.rig_rhs`."""
+    servo, rig = config.servo, config.rig
+    drive = np.empty(N_DRIVE_PARAMETERS)
+    drive[DRIVE_OMEGA_S] = servo.omega_s
+    drive[DRIVE_ZETA_S] = servo.zeta_s
+    drive[DRIVE_MASS] = rig.m_s
+    drive[DRIVE_COULOMB] = rig.F_c
+    drive[DRIVE_VISCOUS] = rig.b_v
+    drive[DRIVE_V_EPS] = servo.v_eps
+    drive[DRIVE_OMEGA_IDEAL] = servo.omega_ideal
+    drive[DRIVE_ZETA_IDEAL] = servo.zeta_ideal
+    return drive
 
 
 @njit
-def emulate_sample_into(x, cmd, normals_k, uniforms_k, offset, out_left, out_val, sensor_p, h,
-                        n_sub, drive_mode, drive, c, newton_iter, tol, w, k, Q, QD, S, SD, SDD,
-                        F, EE, EEV, K, W, R, SM, KM):
-    """One sample of :func:`emulate_batch_into`: integrate with command ``cmd`` (3, 2), then
-    write the state and the sensor readings after the sample into row k of the outputs.
-    Returns True if the constraint closure converged."""
+def emulate_sample_into(state, params, cmd, normals_k, uniforms_k, k, out):
+    """One sample of :func:`emulate_batch_into`: integrate ``state`` with command ``cmd``
+    (3, 2), then write the state and the sensor readings after the sample into row k of
+    ``out`` (an :class:`EmulatorBatch`). Returns True if the constraint closure converged."""
+    c = params.c
+    x = state.x
+    w = state.work
     n = c.phi_J.shape[0]
     f = n + 2
-    rp, rv, _, ok = rk4_step(x, cmd, h, n_sub, drive_mode, drive, c, newton_iter, tol, w)
+    rp, rv, _, ok = rk4_step(x, cmd, params.h, params.n_sub, params.drive_mode, params.drive, c,
+                             params.newton_iter, params.tol, w)
     q = x[:f]
     qd = x[f:2 * f]
     s = x[2 * f:2 * f + 2]
     sd = x[2 * f + 2:2 * f + 4]
     for i in range(f):
-        Q[k, i] = q[i]
-        QD[k, i] = qd[i]
+        out.q[k, i] = q[i]
+        out.qd[k, i] = qd[i]
     for i in range(2):
-        S[k, i] = s[i]
-        SD[k, i] = sd[i]
-        SDD[k, i] = w.sdd0[i]
-        F[k, i] = w.F0[i]
-    ee_position_into(q, s, c, EE[k])
-    ee_velocity_into(q, qd, s, sd, c, EEV[k])
-    curvature_into(q, c, K[k])
-    W[k] = x[2 * f + 4]
-    R[k] = max(rp, rv)
-    sensor_sample_into(s, K[k], offset, out_left, out_val, normals_k, uniforms_k, sensor_p,
-                       SM[k], KM[k])
+        out.s[k, i] = s[i]
+        out.sd[k, i] = sd[i]
+        out.drive_acc[k, i] = w.sdd0[i]
+        out.drive_force[k, i] = w.F0[i]
+    ee_position_into(q, s, c, out.ee[k])
+    ee_velocity_into(q, qd, s, sd, c, out.ee_vel[k])
+    curvature_into(q, c, out.kappa[k])
+    out.work[k] = x[2 * f + 4]
+    out.residual[k] = max(rp, rv)
+    sensor_sample_into(s, out.kappa[k], state.sensors, normals_k, uniforms_k, params.sensor_p,
+                       out.s_meas[k], out.kappa_meas[k])
     return ok
 
 
 @njit_borrowing
-def emulate_batch_into(x, cmds, normals, uniforms, offset, out_left, out_val, sensor_p, h,
-                       n_sub, drive_mode, drive, c, newton_iter, tol, w, Q, QD, S, SD, SDD, F,
-                       EE, EEV, K, W, R, SM, KM):
-    """Integrate and measure len(cmds) samples; x is advanced in place, w is the
-    :func:`~rig_emulator.plant.kernels.make_workspace` scratch, the outputs (the fields of
-    :class:`EmulatorBatch`, preallocated) receive the state after each sample. Allocation-free
-    and without reference counting. Returns the count of unconverged closures."""
+def emulate_batch_into(state, params, cmds, normals, uniforms, out):
+    """Integrate and measure len(cmds) samples: ``state`` (:class:`EmulatorState`) is advanced
+    in place, ``out`` (:class:`EmulatorBatch`, preallocated) receives the state after each
+    sample; ``normals``, ``uniforms`` the sensor noise rows of the samples. Allocation-free and
+    without reference counting. Returns the count of unconverged closures."""
     bad = 0
     for k in range(cmds.shape[0]):
-        if not emulate_sample_into(x, cmds[k], normals[k], uniforms[k], offset, out_left,
-                                   out_val, sensor_p, h, n_sub, drive_mode, drive, c,
-                                   newton_iter, tol, w, k, Q, QD, S, SD, SDD, F, EE, EEV, K, W,
-                                   R, SM, KM):
+        if not emulate_sample_into(state, params, cmds[k], normals[k], uniforms[k], k, out):
             bad += 1
     return bad
 
@@ -231,7 +271,12 @@ def stable_substeps(basis: ModalBasis, T: float, limit: float = 2.5) -> int:
 
 class RigEmulator:
     """Emulated rig block. Inputs: drive commands (s, s', s'') per sample. Outputs: measurements
-    and truth after each sample. Deterministic for a seed."""
+    and truth after each sample. Deterministic for a seed.
+
+    Its kernel tuples (:attr:`kernel_state`, :attr:`kernel_params`) are what
+    :func:`emulate_batch_into` and the closed loop's kernel advance; a caller running them
+    takes the sensor noise with :meth:`take_noise` and books the samples with
+    :meth:`commit_batch`."""
 
     def __init__(self, config: EmulatorConfig, rng: np.random.Generator,
                  ee_start: tuple[float, float] = HOME_POSE, basis: ModalBasis | None = None):
@@ -246,17 +291,38 @@ class RigEmulator:
         self.substeps = config.substeps or stable_substeps(self.basis, self.T)
         self._noise = SensorNoise(rng)
         sp = config.sensors
-        self._sensor_p = sp.as_array(self.T)
-        s = config.servo
-        self._drive = np.array([s.omega_s, s.zeta_s, config.rig.m_s, config.rig.F_c,
-                                config.rig.b_v, s.v_eps, s.omega_ideal, s.zeta_ideal])
-        self._drive_mode = SERVO if config.drives == "servo" else IDEAL
+        self._params = EmulatorParams(
+            c=self.c, sensor_p=sp.as_array(self.T), drive=drive_parameters(config),
+            drive_mode=SERVO if config.drives == "servo" else IDEAL,
+            h=self.T / self.substeps, n_sub=self.substeps,
+            newton_iter=config.newton_iterations, tol=config.closure_tolerance)
         ng = len(config.rig.gauge_positions)
-        self._offset = self._noise.initial_offsets(ng, sp.offset_initial)
-        self._out_left = np.zeros(ng, dtype=np.int64)
-        self._out_val = np.zeros(ng)
-        self._work = make_workspace(self.f)
+        sensors = SensorState(self._noise.initial_offsets(ng, sp.offset_initial),
+                              np.zeros(ng, dtype=np.int64), np.zeros(ng))
+        self._state = EmulatorState(np.zeros(2 * self.f + 5), sensors, make_workspace(self.f))
         self.reset_at_rest(np.asarray(inverse_kinematics(config.rig, ee_start), dtype=float))
+
+    # -- kernel interface ----------------------------------------------------------------
+    @property
+    def kernel_state(self) -> EmulatorState:
+        """The state the kernels advance in place (the same arrays for the block's life)."""
+        return self._state
+
+    @property
+    def kernel_params(self) -> EmulatorParams:
+        return self._params
+
+    def take_noise(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """The sensor noise rows (normals (n, 8), uniforms (n, 12)) of the next n samples,
+        consumed."""
+        return self._noise.take(n)
+
+    def allocate_batch(self, n: int) -> EmulatorBatch:
+        return allocate_emulator_batch(n, self.f, self.c.C_kappa.shape[0])
+
+    def commit_batch(self, n: int) -> None:
+        """Book n samples a kernel ran on :attr:`kernel_state` (the clock moves on)."""
+        self._k += n
 
     # -- state ---------------------------------------------------------------------------
     def reset_at_rest(self, s0: np.ndarray) -> None:
@@ -268,10 +334,7 @@ class RigEmulator:
         res = constraints(q, s0, self.c)
         if np.max(np.abs(res)) > 1e-9:
             raise ParameterError(f"rigid start pose does not close the loop (residual {res})")
-        self._x = np.concatenate([q, np.zeros(self.f), s0, np.zeros(2), [0.0]])
-        self._k = 0
-        self._last_acc = np.zeros(2)
-        self._last_force = np.zeros(2)
+        self._set_state(q, np.zeros(self.f), s0, np.zeros(2))
 
     def reset_state(self, q: np.ndarray, qd: np.ndarray, s: np.ndarray, sd: np.ndarray) -> None:
         """Set an arbitrary state; it is projected onto the constraints (12)-(13) first."""
@@ -291,10 +354,14 @@ class RigEmulator:
         if not ok:
             raise ValueError(f"state cannot be closed onto the constraints (residual {rp:.3g} m, "
                              f"{rv:.3g} m/s)")
-        self._x = np.concatenate([q2, qd2, s, sd, [0.0]])
+        self._set_state(q2, qd2, s, sd)
+
+    def _set_state(self, q, qd, s, sd) -> None:
+        st = self._state
+        st.x[:] = np.concatenate([q, qd, s, sd, [0.0]])
+        st.work.sdd0[:] = 0.0  # no sample yet: no drive acceleration and force to report
+        st.work.F0[:] = 0.0
         self._k = 0
-        self._last_acc = np.zeros(2)
-        self._last_force = np.zeros(2)
 
     @property
     def sample_index(self) -> int:
@@ -305,22 +372,21 @@ class RigEmulator:
         return self._k * self.T
 
     def truth(self) -> Truth:
-        f, c, x = self.f, self.c, self._x
+        f, c, x = self.f, self.c, self._state.x
         q, qd, s, sd = x[:f], x[f:2 * f], x[2 * f:2 * f + 2], x[2 * f + 2:2 * f + 4]
         res = np.max(np.abs(constraints(q, s, c)))
         return Truth(t=self.t, q=q.copy(), qd=qd.copy(), s=s.copy(), sd=sd.copy(),
                      ee=ee_position(q, s, c), ee_vel=ee_velocity(q, qd, s, sd, c),
-                     kappa=curvature(q, c), drive_acc=self._last_acc.copy(),
-                     drive_force=self._last_force.copy(), work=float(x[2 * f + 4]),
-                     energy=float(mechanical_energy(q, qd, s, sd, c)), residual=float(res))
+                     kappa=curvature(q, c), drive_acc=self._state.work.sdd0.copy(),
+                     drive_force=self._state.work.F0.copy(), work=float(x[2 * f + 4]),
+                     residual=float(res), energy=float(mechanical_energy(q, qd, s, sd, c)))
 
     def measure(self) -> Measurement:
         """A reading at the current instant (consumes one sample of sensor noise)."""
-        f, x = self.f, self._x
+        f, x = self.f, self._state.x
         normals, uniforms = self._noise.take(1)
-        sm, km = sensor_sample(x[2 * f:2 * f + 2], curvature(x[:f], self.c), self._offset,
-                               self._out_left, self._out_val, normals[0], uniforms[0],
-                               self._sensor_p)
+        sm, km = sensor_sample(x[2 * f:2 * f + 2], curvature(x[:f], self.c), self._state.sensors,
+                               normals[0], uniforms[0], self._params.sensor_p)
         return Measurement(self.t, sm, km)
 
     # -- stepping ------------------------------------------------------------------------
@@ -337,34 +403,22 @@ class RigEmulator:
         """Apply N commands (N, 3, 2); returns measurements and truth after each sample."""
         cmds = self._check_commands(cmds)
         N = cmds.shape[0]
-        normals, uniforms = self._noise.take(N)
-        cfg = self.config
-        x = self._x.copy()
-        out = allocate_emulator_batch(N, self.c.phi_J.shape[0] + 2, self.c.C_kappa.shape[0])
-        bad = emulate_batch_into(
-            x, cmds, normals, uniforms, self._offset, self._out_left, self._out_val,
-            self._sensor_p, self.T / self.substeps, self.substeps, self._drive_mode, self._drive,
-            self.c, cfg.newton_iterations, cfg.closure_tolerance, self._work, *out)
-        Q, QD, S, SD, SDD, F, EE, EEV, K, W, R, SM, KM = out
+        normals, uniforms = self.take_noise(N)
+        out = self.allocate_batch(N)
+        bad = emulate_batch_into(self._state, self._params, cmds, normals, uniforms, out)
         t = (self._k + 1 + np.arange(N)) * self.T
-        self._x = x
-        self._k += N
-        if N:
-            self._last_acc = SDD[-1].copy()
-            self._last_force = F[-1].copy()
-        return (MeasurementBatch(t, SM, KM),
-                TruthBatch(t, Q, QD, S, SD, EE, EEV, K, SDD, F, W, R, int(bad)))
+        self.commit_batch(N)
+        return (MeasurementBatch(t, out.s_meas, out.kappa_meas),
+                TruthBatch(t, *out[:len(TRUTH_FIELDS)], int(bad)))
 
     def step(self, command: np.ndarray) -> tuple[Measurement, Truth]:
         """Apply one command [[s1, s2], [s1', s2'], [s1'', s2'']] for one sample T."""
         meas, truth = self.run(np.asarray(command, dtype=float)[None])
-        tr = Truth(t=float(truth.t[0]), q=truth.q[0], qd=truth.qd[0], s=truth.s[0],
-                   sd=truth.sd[0], ee=truth.ee[0], ee_vel=truth.ee_vel[0], kappa=truth.kappa[0],
-                   drive_acc=truth.drive_acc[0], drive_force=truth.drive_force[0],
-                   work=float(truth.work[0]),
-                   energy=float(mechanical_energy(truth.q[0], truth.qd[0], truth.s[0],
-                                                  truth.sd[0], self.c)),
-                   residual=float(truth.residual[0]))
+        row = {name: getattr(truth, name)[0] for name in TRUTH_FIELDS}
+        for name in _TRUTH_SCALARS:
+            row[name] = float(row[name])
+        energy = mechanical_energy(row["q"], row["qd"], row["s"], row["sd"], self.c)
+        tr = Truth(t=float(truth.t[0]), **row, energy=float(energy))
         return Measurement(float(meas.t[0]), meas.s[0], meas.kappa[0]), tr
 
 

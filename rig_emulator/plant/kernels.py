@@ -43,6 +43,11 @@ from estimator_core.model.dynamics import (
 SERVO = 0
 IDEAL = 1
 
+# indices into the drive parameter vector (``drive``) of :func:`rig_rhs`
+(DRIVE_OMEGA_S, DRIVE_ZETA_S, DRIVE_MASS, DRIVE_COULOMB, DRIVE_VISCOUS, DRIVE_V_EPS,
+ DRIVE_OMEGA_IDEAL, DRIVE_ZETA_IDEAL) = range(8)
+N_DRIVE_PARAMETERS = 8
+
 
 class Workspace(NamedTuple):
     C: np.ndarray  # (2, f)
@@ -96,7 +101,8 @@ def _tracking_acceleration(tau, x, f, cmd, omega, zeta, out):
 def rig_rhs(x, tau, cmd, drive_mode, drive, c, w, xd):
     """Write the emulator state derivative into xd; q'', s'', lambda, F_mech land in w.
 
-    ``drive`` = [omega_s, zeta_s, m_s, F_c, b_v, v_eps, omega_ideal, zeta_ideal].
+    ``drive`` = [omega_s, zeta_s, m_s, F_c, b_v, v_eps, omega_ideal, zeta_ideal] (indices
+    ``DRIVE_*``).
     q'' = M^{-1}(f + B s'' + C^T lambda) is eliminated (O(n^2) through the constant M_ee), which
     leaves a 4x4 system in (s'', lambda) for servo drives and a 2x2 one for ideal drives.
     """
@@ -147,8 +153,8 @@ def rig_rhs(x, tau, cmd, drive_mode, drive, c, w, xd):
     lam = w.lam
     if drive_mode == SERVO:
         a = w.b
-        _tracking_acceleration(tau, x, f, cmd, drive[0], drive[1], a)
-        m_s = drive[2]
+        _tracking_acceleration(tau, x, f, cmd, drive[DRIVE_OMEGA_S], drive[DRIVE_ZETA_S], a)
+        m_s = drive[DRIVE_MASS]
         bas00 = 0.0
         bas10 = 0.0
         bal00 = 0.0
@@ -168,8 +174,11 @@ def rig_rhs(x, tau, cmd, drive_mode, drive, c, w, xd):
         A = w.A
         b = w.b
         # drive rows: (M_ss + m_s - B^T A_s) s'' - (B^T A_l + c_s^T) lambda = rhs_s + B^T a0
-        fr0 = drive[3] * np.tanh(x[2 * f + 2] / drive[5]) + drive[4] * x[2 * f + 2]
-        fr1 = drive[3] * np.tanh(x[2 * f + 3] / drive[5]) + drive[4] * x[2 * f + 3]
+        f_c = drive[DRIVE_COULOMB]
+        v_eps = drive[DRIVE_V_EPS]
+        b_v = drive[DRIVE_VISCOUS]
+        fr0 = f_c * np.tanh(x[2 * f + 2] / v_eps) + b_v * x[2 * f + 2]
+        fr1 = f_c * np.tanh(x[2 * f + 3] / v_eps) + b_v * x[2 * f + 3]
         b0 = m_s * a[0] - fr0 + fs[0] + ba0
         b1 = m_s * a[1] - fr1 + fs[1] + ba1
         A[0, 0] = c.m_long + m_s - bas00
@@ -199,7 +208,8 @@ def rig_rhs(x, tau, cmd, drive_mode, drive, c, w, xd):
         lam[0] = b[2]
         lam[1] = b[3]
     else:
-        _tracking_acceleration(tau, x, f, cmd, drive[6], drive[7], sdd)
+        _tracking_acceleration(tau, x, f, cmd, drive[DRIVE_OMEGA_IDEAL], drive[DRIVE_ZETA_IDEAL],
+                               sdd)
         r0 = -g[0] - ca0 - cas00 * sdd[0] - cas01 * sdd[1]
         r1 = -g[1] - ca1 - cas10 * sdd[0] - cas11 * sdd[1]
         det = cal00 * cal11 - cal01 * cal10

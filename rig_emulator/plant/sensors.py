@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from typing import NamedTuple
 
 import numpy as np
 
@@ -18,6 +19,10 @@ from estimator_core.params import ParameterError
 N_NORMAL = 8  # per sample: 2 encoder noise, 3 gauge noise, 3 offset increments
 N_UNIFORM = 12  # per sample: 3 outlier arrivals, 3 amplitudes, 3 signs, 3 durations
 _BLOCK = 4096
+
+# indices into the sensor parameter vector of :meth:`SensorParameters.as_array`
+(SP_ENCODER_RESOLUTION, SP_ENCODER_SIGMA, SP_SIGMA_KAPPA, SP_OFFSET_STEP, SP_OUTLIER_PROBABILITY,
+ SP_OUTLIER_MIN, SP_OUTLIER_MAX, SP_OUTLIER_MIN_SAMPLES, SP_OUTLIER_MAX_SAMPLES) = range(9)
 
 
 @dataclass(frozen=True)
@@ -64,47 +69,71 @@ class SensorParameters:
         raise ParameterError(f"sensor profile must be 'default' or 'clean', got {name!r}")
 
     def as_array(self, T: float) -> np.ndarray:
-        return np.array([
-            self.encoder_resolution, self.encoder_sigma, self.sigma_kappa,
-            self.offset_walk * math.sqrt(T), 1.0 - math.exp(-self.outlier_rate * T),
-            self.outlier_min, self.outlier_max, float(self.outlier_min_samples),
-            float(self.outlier_max_samples),
-        ])
+        """The kernel's parameter vector (indices ``SP_*``): per sample, the offset's random-walk
+        step sigma and the probability of an outlier arrival."""
+        p = np.empty(9)
+        p[SP_ENCODER_RESOLUTION] = self.encoder_resolution
+        p[SP_ENCODER_SIGMA] = self.encoder_sigma
+        p[SP_SIGMA_KAPPA] = self.sigma_kappa
+        p[SP_OFFSET_STEP] = self.offset_walk * math.sqrt(T)
+        p[SP_OUTLIER_PROBABILITY] = 1.0 - math.exp(-self.outlier_rate * T)
+        p[SP_OUTLIER_MIN] = self.outlier_min
+        p[SP_OUTLIER_MAX] = self.outlier_max
+        p[SP_OUTLIER_MIN_SAMPLES] = float(self.outlier_min_samples)
+        p[SP_OUTLIER_MAX_SAMPLES] = float(self.outlier_max_samples)
+        return p
+
+
+class SensorState(NamedTuple):
+    """State of the sensors between samples: the gauges' zero offsets and their outliers."""
+
+    offset: np.ndarray  # (n_gauges,) current zero offset [1/m]
+    outlier_left: np.ndarray  # (n_gauges,) int64 samples the current outlier still lasts
+    outlier_value: np.ndarray  # (n_gauges,) its value [1/m]
 
 
 @njit
-def sensor_sample(s, kappa, offset, outlier_left, outlier_value, normals, uniforms, p):
-    """One sample of encoder and gauge readings; updates offset and outlier state in place."""
+def sensor_sample(s, kappa, state, normals, uniforms, p):
+    """One sample of encoder and gauge readings; updates ``state`` (a :class:`SensorState`)
+    in place."""
     s_meas = np.empty(2)
     k_meas = np.empty(kappa.shape[0])
-    sensor_sample_into(s, kappa, offset, outlier_left, outlier_value, normals, uniforms, p,
-                       s_meas, k_meas)
+    sensor_sample_into(s, kappa, state, normals, uniforms, p, s_meas, k_meas)
     return s_meas, k_meas
 
 
 @njit
-def sensor_sample_into(s, kappa, offset, outlier_left, outlier_value, normals, uniforms, p,
-                       s_meas, k_meas):
-    """:func:`sensor_sample` writing into s_meas (2,) and k_meas (n_gauges,)."""
+def sensor_sample_into(s, kappa, state, normals, uniforms, p, s_meas, k_meas):
+    """:func:`sensor_sample` writing into s_meas (2,) and k_meas (n_gauges,): quantised noisy
+    encoders; gauges with a random-walk zero offset, white noise and outliers of random
+    amplitude, sign and duration (layout of ``normals`` and ``uniforms``: see N_NORMAL,
+    N_UNIFORM)."""
     n_g = kappa.shape[0]
+    offset = state.offset
+    outlier_left = state.outlier_left
+    outlier_value = state.outlier_value
+    resolution = p[SP_ENCODER_RESOLUTION]
+    sigma_kappa = p[SP_SIGMA_KAPPA]
     for i in range(2):
-        v = s[i] + p[1] * normals[i]
-        if p[0] > 0.0:
-            v = np.round(v / p[0]) * p[0]
+        v = s[i] + p[SP_ENCODER_SIGMA] * normals[i]
+        if resolution > 0.0:
+            v = np.round(v / resolution) * resolution
         s_meas[i] = v
     for g in range(n_g):
-        offset[g] += p[3] * normals[5 + g]
-        if outlier_left[g] == 0 and uniforms[g] < p[4]:
-            amp = p[5] + (p[6] - p[5]) * uniforms[3 + g]
+        offset[g] += p[SP_OFFSET_STEP] * normals[5 + g]
+        if outlier_left[g] == 0 and uniforms[g] < p[SP_OUTLIER_PROBABILITY]:
+            lo = p[SP_OUTLIER_MIN]
+            amp = lo + (p[SP_OUTLIER_MAX] - lo) * uniforms[3 + g]
             sign = 1.0 if uniforms[6 + g] < 0.5 else -1.0
-            span = int(p[8] - p[7] + 1.0)
-            outlier_left[g] = int(p[7]) + min(int(uniforms[9 + g] * span), span - 1)
-            outlier_value[g] = sign * amp * p[2]
+            shortest = p[SP_OUTLIER_MIN_SAMPLES]
+            span = int(p[SP_OUTLIER_MAX_SAMPLES] - shortest + 1.0)
+            outlier_left[g] = int(shortest) + min(int(uniforms[9 + g] * span), span - 1)
+            outlier_value[g] = sign * amp * sigma_kappa
         out = 0.0
         if outlier_left[g] > 0:
             out = outlier_value[g]
             outlier_left[g] -= 1
-        k_meas[g] = kappa[g] + offset[g] + p[2] * normals[2 + g] + out
+        k_meas[g] = kappa[g] + offset[g] + sigma_kappa * normals[2 + g] + out
 
 
 class SensorNoise:
