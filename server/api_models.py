@@ -23,9 +23,6 @@ from estimator_core.tunables import (
     check,
 )
 
-CORNER_BOUNDS_HZ = (CONTROLLER_TUNABLES["gauge_hz"].bounds.lower,
-                    CONTROLLER_TUNABLES["gauge_hz"].bounds.upper)  # high-pass corners
-
 Number = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 PositiveNumber = Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0)]
 NonNegativeNumber = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0)]

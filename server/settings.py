@@ -14,6 +14,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8000
 DEFAULT_VISER_PORT = 8080
@@ -149,9 +151,16 @@ def _check_host(host: Any, source: str) -> None:
                             f"interfaces)")
 
 
-def _check_port(port: Any, source: str, *, allow_zero: bool) -> None:
+def is_port(port: Any, *, allow_zero: bool) -> bool:
+    """An integer port number in 1..65535 (0 too with ``allow_zero``): the one check of a port
+    value, for the settings and the 3D view's constructor."""
     lo = 0 if allow_zero else 1
-    if isinstance(port, bool) or not isinstance(port, int) or not lo <= port <= 65535:
+    return (not isinstance(port, bool) and isinstance(port, (int, np.integer))
+            and lo <= port <= 65535)
+
+
+def _check_port(port: Any, source: str, *, allow_zero: bool) -> None:
+    if not is_port(port, allow_zero=allow_zero):
         extra = ", or 0 to disable the 3D view" if allow_zero else ""
         raise SettingsError(f"{source} {port!r}: expected an integer port in 1..65535{extra}")
 

@@ -58,6 +58,7 @@ from estimator_core.model.link_shape import (
     sled_points,
 )
 from server.ports import PortUnavailableError, check_port_free
+from server.settings import is_port
 from server.telemetry import CHANNEL_INDEX, SAMPLE_RATE_HZ
 
 log = logging.getLogger(__name__)
@@ -230,8 +231,7 @@ class ViserView:
             raise TypeError("client must have a reader(start=...) method (a LoopClient)")
         if not isinstance(host, str) or not host:
             raise ValueError(f"host must be a non-empty string, got {host!r}")
-        if isinstance(port, bool) or not isinstance(port, (int, np.integer)) \
-                or not 0 <= port <= 65535:
+        if not is_port(port, allow_zero=True):
             raise ValueError(f"port must be an integer in [0, 65535] (0: any free port), "
                              f"got {port!r}")
         self.rate_hz = _check_number("rate_hz", rate_hz, *RATE_RANGE)

@@ -90,7 +90,7 @@ loop.start(default_line())
 e, s, c, p_des, v_des = loop.advance(100)  # compiles the closed-loop entry point
 assert np.isfinite(e.ee).all()
 from estimator_core.control.controller import controller_run_into
-controller_run_into(loop._kp, loop.state, s.ee, s.ee_vel, p_des, v_des,
+controller_run_into(loop.controller_kernel_params, loop.state, s.ee, s.ee_vel, p_des, v_des,
                     np.ascontiguousarray(s.drives[:, :, 0]), c.xi_dot, np.zeros((100, 2)),
                     c.cmd, np.empty((100, 3, 2)), np.empty(100, dtype=np.int64))
 

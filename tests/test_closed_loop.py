@@ -18,6 +18,7 @@ from estimator_core.motion.trajectories import default_line, feedforward
 from estimator_core.params import RigParameters
 from rig_emulator.loop.closedloop import (
     GROWTH_TOLERANCE,
+    ClosedLoop,
     ClosedLoopConfig,
     post_motion_growth,
     simulate_closed_loop,
@@ -216,3 +217,28 @@ def test_without_compensation_the_paper_loop_is_unstable():
     m = runs[False].metrics()
     assert m["command_saturated_samples"] > 0 or m["diverged"]
     assert np.all(np.isfinite(runs[False].cmd))  # saturated, never a non-finite command
+
+
+def test_a_new_gauge_corner_reaches_the_loop_kernel():
+    """The gauge high-pass runs in the closed-loop kernel ahead of the estimator: a corner set
+    while running (PUT /api/gains gauge_hz) must filter like one the loop was built with (it
+    kept the corner of the start before)."""
+    from estimator_core.control.filters import HighPassParameters
+
+    def loop_with(gauge_hz: float) -> ClosedLoop:
+        params = ControllerParameters.for_mode("paper+damping",
+                                               highpass=HighPassParameters(gauge_hz=gauge_hz))
+        loop = ClosedLoop(ClosedLoopConfig(controller=params, mode="paper+damping"),
+                          np.random.default_rng(5), (0.40, 0.80))
+        loop.start(default_line())
+        return loop
+
+    built = loop_with(1.5)
+    retuned = loop_with(0.0)
+    retuned.set_parameters(built.params)
+    np.testing.assert_array_equal(retuned.work.gauge_hp, built.work.gauge_hp)
+    _, est_a, ctl_a, _, _ = built.advance(400)
+    _, est_b, ctl_b, _, _ = retuned.advance(400)
+    np.testing.assert_array_equal(est_a.ee, est_b.ee)
+    np.testing.assert_array_equal(ctl_a.corr, ctl_b.corr)
+    assert not np.array_equal(built.work.gauge_hp, loop_with(0.0).work.gauge_hp)

@@ -37,7 +37,12 @@ from estimator_core.control.filters import (
     HighPassParameters,
     model_compensator,
 )
-from estimator_core.estimation.estimator import Estimator, EstimatorOutput, rest_configuration
+from estimator_core.estimation.estimator import (
+    Estimator,
+    EstimatorOutput,
+    first_mode_input_influence,
+    rest_configuration,
+)
 from estimator_core.model import dynamics as model
 from estimator_core.model.kinematics import (
     COND_MAX,
@@ -58,7 +63,7 @@ from estimator_core.tunables import (
     PAPER_GAINS,
     box,
 )
-from rig_emulator.loop.closedloop import ClosedLoop, ClosedLoopConfig, first_mode_input_influence
+from rig_emulator.loop.closedloop import ClosedLoop, ClosedLoopConfig
 from rig_emulator.plant.emulator import EmulatorConfig, RigEmulator, Truth
 
 P_BOUNDS, D_BOUNDS, K_BOUNDS = box("P"), box("D"), box("K")
@@ -753,7 +758,7 @@ def switching():
     loop = ClosedLoop(ClosedLoopConfig(controller=params, mode="paper+damping"),
                       np.random.default_rng(0), tuple(line.start_point))
     loop.start(line)
-    n_traj = loop._ff.t.size - 1
+    n_traj = loop.feedforward.t.size - 1
     rng = np.random.default_rng(2017)
     toggles = np.sort(rng.choice(np.arange(1, n_traj), N_TOGGLES, replace=False))
     corr, flags, enabled = [np.zeros((1, 3, 2))], [np.zeros(1, dtype=np.int64)], [True]
@@ -867,7 +872,7 @@ def test_corrections_return_within_tau_off_and_do_not_drift(switching):
 
 def test_invalid_parameters_leave_the_running_loop_unchanged(switching):
     loop = switching.loop
-    before = [a.copy() for a in loop._kp]
+    before = [a.copy() for a in loop.controller_kernel_params]
     state = [a.copy() for a in loop.state]
     with pytest.raises(ParameterError) as err:
         loop.set_parameters(ControllerParameters(P=-1))
@@ -876,7 +881,7 @@ def test_invalid_parameters_leave_the_running_loop_unchanged(switching):
         loop.set_controller("yes")  # type: ignore[arg-type]
     with pytest.raises(ParameterError):
         loop.set_controller(True, mode="pid")
-    for old, new in zip(before, loop._kp, strict=True):
+    for old, new in zip(before, loop.controller_kernel_params, strict=True):
         np.testing.assert_array_equal(old, new)
     for old, new in zip(state, loop.state, strict=True):
         np.testing.assert_array_equal(old, new)
@@ -887,11 +892,11 @@ def test_set_parameters_refuses_unvalidated_objects(switching):
     """Only a (validated) ControllerParameters may reach the kernel: a look-alike object with
     P = -1 must be refused, the loop unchanged."""
     loop = switching.loop
-    before = [a.copy() for a in loop._kp]
+    before = [a.copy() for a in loop.controller_kernel_params]
     fake = types.SimpleNamespace(**{f.name: getattr(switching.params, f.name)
                                     for f in dataclasses.fields(ControllerParameters)})
     fake.P = -1.0
     with pytest.raises((TypeError, ParameterError)):
         loop.set_parameters(fake)  # type: ignore[arg-type]
-    for old, new in zip(before, loop._kp, strict=True):
+    for old, new in zip(before, loop.controller_kernel_params, strict=True):
         np.testing.assert_array_equal(old, new)

@@ -70,3 +70,40 @@ def test_link_finder_sees_links_and_skips_code():
     text = ("see [a](a.md) and ![p](p.png), [`x`](x.md#h)\n`[no](no.md)`\n"
             "```text\n[no](fence.md)\n```\n")
     assert _links(text) == ["a.md", "p.png", "x.md#h"]
+
+
+def _power_text(v: float) -> str:
+    """A bound as the documents write it: 5, 12.5, 0.1, 1, 10 or a power of ten (10⁻³, 10²)."""
+    import math
+
+    if v in (0.0, 0.1, 1.0, 10.0) or not math.log10(abs(v)).is_integer():
+        return f"{v:g}"
+    n = int(math.log10(v))
+    sup = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
+    return "10" + str(n).translate(sup)
+
+
+def test_the_documents_state_the_tunables_table():
+    """Bounds the documents write out are the table's (estimator_core/tunables.py), so a bound
+    changed there and not in the text fails here."""
+    from estimator_core.tunables import TUNABLES, box
+
+    def interval(name: str) -> str:
+        lo, hi = box(name)
+        return f"[{_power_text(lo)}, {_power_text(hi)}]"
+
+    read = {name: (ROOT / "docs" / name).read_text() for name in
+            ("http-api.md", "cli.md", "controller.md")}
+    expected = {
+        "http-api.md": [f"`{n}` {interval(n)}" for n in
+                        ("P", "D", "K", "gauge_hz", "return_frequency_hz", "sigma_m",
+                         "q_position", "q_velocity", "q_offset", "sigma_kappa")],
+        "cli.md": [f"P ∈ {interval('P')}", f"D ∈ {interval('D')}", f"in {interval('K')}"],
+        "controller.md": [f"P ∈ {interval('P')}", f"D ∈ {interval('D')}",
+                          f"K ∈ {interval('K')}"],
+    }
+    missing = [f"{doc}: {text}" for doc, texts in expected.items() for text in texts
+               if text not in read[doc]]
+    assert not missing, "documents disagree with estimator_core/tunables.py:\n" + "\n".join(
+        missing)
+    assert set(TUNABLES) >= {"P", "D", "K", "sigma_m"}

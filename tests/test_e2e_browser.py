@@ -237,7 +237,9 @@ def _slider_agrees(page, key: str) -> bool:
 
 def test_a_rejected_gain_update_shows_each_error_at_its_field(page, server):
     from estimator_core.control.controller import K_BOUNDS, P_BOUNDS
-    from server.api_models import CORNER_BOUNDS_HZ
+    from estimator_core.tunables import box
+
+    CORNER_BOUNDS_HZ = box("gauge_hz")
 
     base, _ = server
     before = _get(base + "/api/gains")[1]

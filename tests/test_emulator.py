@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.optimize import curve_fit
 
 from estimator_core.model import dynamics as model
 from estimator_core.model.analysis import drives_locked_modes
@@ -14,6 +13,7 @@ from estimator_core.params import ParameterError, RigParameters
 from rig_emulator.loop.openloop import feedforward_commands, simulate_open_loop
 from rig_emulator.plant.emulator import EmulatorConfig, RigEmulator, rest_command
 from rig_emulator.plant.sensors import SensorNoise, SensorParameters, SensorState, sensor_sample
+from server.studies.figure_groups import free_vibration_fit
 
 UNDAMPED = RigParameters(zeta_1=0.0)
 CLEAN = SensorParameters.clean()
@@ -68,29 +68,11 @@ def test_constraints_closed_after_every_sample(family, n, drives):
 
 
 def test_free_vibration_frequency_matches_first_eigenfrequency():
-    cfg = EmulatorConfig(drives="ideal", sensors=CLEAN)
-    emu = RigEmulator(cfg, np.random.default_rng(0))
-    x0 = emu.truth()
-    q = x0.q.copy()
-    q[2] = 0.01
-    emu.reset_state(q, np.zeros_like(q), x0.s, np.zeros(2))
-    n = int(round(40.0 / cfg.rig.T))
-    _, truth = emu.run(np.repeat(rest_command(x0.s)[None], n, axis=0))
-    sl = slice(int(round(1.0 / cfg.rig.T)), None, 8)  # skip 1 s: higher modes decay
-    t = truth.t[sl]
-    y = truth.kappa[sl, 1]
-    f1 = drives_locked_modes(emu.basis).frequencies_hz[0]
-
-    def damped(t, a, zeta_w, f, phi, off):
-        return a * np.exp(-zeta_w * t) * np.cos(2 * np.pi * f * t + phi) + off
-
-    # start from an FFT peak, refine with a damped-sinusoid fit
-    spec = np.abs(np.fft.rfft((y - y.mean()) * np.hanning(y.size)))
-    freqs = np.fft.rfftfreq(y.size, t[1] - t[0])
-    f_fft = freqs[np.argmax(spec)]
-    p, _ = curve_fit(damped, t, y, p0=[np.ptp(y) / 2, 0.1, f_fft, 0.0, 0.0])
-    assert abs(p[2] / f1 - 1) < 5e-3
-    assert abs(p[2] / 2.489 - 1) < 5e-3
+    # the fit the model figures pin (a damped sinusoid on the middle gauge from q_e1 = 0.01)
+    f, zeta, f1 = free_vibration_fit()
+    assert abs(f / f1 - 1) < 5e-3
+    assert abs(f / 2.489 - 1) < 5e-3
+    assert 0.0 < zeta < 0.05
 
 
 def test_stepping_and_batching_give_identical_runs():

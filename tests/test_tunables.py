@@ -226,3 +226,22 @@ def test_trajectory_types_are_defined_once():
     for kind, model in TRAJECTORY_MODELS.items():
         assert model.model_fields["type"].annotation.__args__ == (kind,)
 
+
+
+def test_the_dashboards_trajectory_and_shaper_choices_are_the_servers():
+    """The dashboard's form has one fieldset per trajectory type, so its choices are written in
+    web/index.html; they must be exactly the server's (a type added to the API without a form,
+    or a form for a type the API lacks, fails here)."""
+    from server.planning import TRAJECTORY_TYPES
+
+    html = (Path(__file__).resolve().parents[1] / "web" / "index.html").read_text()
+
+    def options(select_id: str) -> list[str]:
+        block = re.search(rf'<select id="{select_id}">(.*?)</select>', html, re.S)
+        assert block, select_id
+        return re.findall(r'<option value="([^"]+)"', block.group(1))
+
+    assert options("traj-type") == list(TRAJECTORY_TYPES)
+    assert options("traj-shaper") == list(tunables.SHAPER_KINDS)
+    fieldsets = re.findall(r'<fieldset class="traj-fields" data-type="([^"]+)"', html)
+    assert sorted(fieldsets) == sorted(TRAJECTORY_TYPES)

@@ -63,8 +63,9 @@ D_BOUNDS = box("D")  # 1/s
 K_BOUNDS = box("K")  # 1/s, added 2 zeta_1 omega_1; 20 left 0.65 mm at rest in `damping`
 RETURN_BOUNDS_HZ = box("return_frequency_hz")
 
-# indices into ControllerKernelParams.values
-_P, _D, _K, _WR, _ALIM, _VLIM, _STROKE, _COND, _T, _X10, _X20, _LJ, _L2, _L = range(14)
+# named indices into ControllerKernelParams.values
+(KP_P, KP_D, KP_K, KP_WR, KP_ALIM, KP_VLIM, KP_STROKE, KP_COND, KP_T, KP_X10, KP_X20, KP_LJ,
+ KP_L2, KP_L) = range(14)
 # indices into the int64 switch array
 SW_ENABLED, SW_PAPER, SW_DAMPING, SW_COMPENSATION, SW_TABLE = range(5)
 COND_MAX_RANGE = (2.0, 1e6)  # accepted cond_max
@@ -153,7 +154,7 @@ class ControllerParameters:
 class ControllerKernelParams(NamedTuple):
     """Numbers of the controller kernel; replaced in place between batches."""
 
-    values: np.ndarray  # (14,) see the _P ... _L indices
+    values: np.ndarray  # (14,) see the KP_P ... KP_L indices
     gc: np.ndarray  # (5,) biquad of G_c
     hp_vel: np.ndarray  # (3,) first-order high-pass on the velocity error
     hp_acc: np.ndarray  # (3,) ... on a_c
@@ -289,7 +290,7 @@ def pd_demand_into(kp, cs, p_est, v_est, p_des, v_des, u):
     for i in range(2):
         e = p_des[i] - p_est[i]
         ed = first_order_step(kp.hp_vel, cs.hp_vel[i], v_des[i] - v_est[i])
-        ui = v[_P] * e + v[_D] * ed
+        ui = v[KP_P] * e + v[KP_D] * ed
         if kp.switches[SW_COMPENSATION]:
             ui = biquad_step(kp.gc, cs.gc[i], ui)
         u[i] = ui
@@ -308,7 +309,7 @@ def controller_feedthrough_into(kp, s_est, inputs_ok, D):
                 D[a, b] = kp.table_D[j, a, b]
         return condition_2x2(D)
     if inputs_ok:
-        return rigid_feedthrough_into(s_est, v[_X10], v[_X20], v[_LJ], v[_L2], v[_L], D)
+        return rigid_feedthrough_into(s_est, v[KP_X10], v[KP_X20], v[KP_LJ], v[KP_L2], v[KP_L], D)
     return np.inf
 
 
@@ -423,19 +424,19 @@ def controller_step(kp, cs, p_est, v_est, p_des, v_des, s_est, xi_dot, gamma, cm
     a_pd0 = 0.0
     a_pd1 = 0.0
     if inputs_ok:
-        a_pd0, a_pd1, singular = feedthrough_inverse(D, cond, v[_COND], u)
+        a_pd0, a_pd1, singular = feedthrough_inverse(D, cond, v[KP_COND], u)
         if singular:
             flags |= FLAG_SINGULAR
     # 4: modal damping through the first mode's input influence
     a_d0 = 0.0
     a_d1 = 0.0
     if inputs_ok:
-        a_d0, a_d1 = modal_damping_accelerations(D, cond, v[_COND], gamma, xi_dot, v[_K])
+        a_d0, a_d1 = modal_damping_accelerations(D, cond, v[KP_COND], gamma, xi_dot, v[KP_K])
     # 5: switch, high-pass, limit, integrate
     corr = cs.corr
     for i in range(2):
         # the feedback part is high-passed; the return law is not (it must reach zero)
-        ret = return_acceleration(v[_WR], corr[0, i], corr[1, i])
+        ret = return_acceleration(v[KP_WR], corr[0, i], corr[1, i])
         fb = 0.0
         if sw[SW_PAPER]:
             fb += a_pd0 if i == 0 else a_pd1
@@ -452,7 +453,7 @@ def controller_step(kp, cs, p_est, v_est, p_des, v_des, s_est, xi_dot, gamma, cm
             flags |= FLAG_NONFINITE
             a = 0.0
             cs.hp_acc[i, 0] = 0.0
-        if limit_and_integrate(corr, i, a, v[_T], v[_ALIM], v[_VLIM], v[_STROKE], cmd_next):
+        if limit_and_integrate(corr, i, a, v[KP_T], v[KP_ALIM], v[KP_VLIM], v[KP_STROKE], cmd_next):
             flags |= FLAG_SATURATED
     cs.flags[0] = flags
     return flags

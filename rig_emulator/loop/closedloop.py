@@ -26,18 +26,15 @@ import numpy as np
 
 from estimator_core._jit import njit_borrowing
 from estimator_core.control.controller import (
-    _ALIM,
-    _STROKE,
-    _VLIM,
+    KP_ALIM,
+    KP_STROKE,
+    KP_VLIM,
     ControllerParameters,
     controller_step,
     kernel_params,
     make_controller_state,
     mode_switches,
 )
-from estimator_core.control.controller import FLAG_NONFINITE as FLAG_NONF
-from estimator_core.control.controller import FLAG_SATURATED as FLAG_SAT
-from estimator_core.control.controller import FLAG_SINGULAR as FLAG_SING
 from estimator_core.control.filters import first_order_step, model_compensator
 from estimator_core.estimation.estimator import (
     Estimator,
@@ -49,6 +46,7 @@ from estimator_core.estimation.estimator import (
 from estimator_core.model.kinematics import feedthrough_table
 from estimator_core.motion.shaping import SHAPER_KINDS, Shaper, model_shaper, shaped
 from estimator_core.motion.trajectories import StoppingTrajectory, Trajectory, feedforward
+from estimator_core.tunables import FLAG_FAULT, FLAG_NONFINITE, FLAG_SATURATED, FLAG_SINGULAR
 from rig_emulator.loop.openloop import OpenLoopRun, feedforward_commands, held_commands
 from rig_emulator.plant.emulator import (
     EmulatorBatch,
@@ -57,8 +55,6 @@ from rig_emulator.plant.emulator import (
     emulate_sample_into,
 )
 from rig_emulator.plant.sensors import SensorParameters
-
-FLAG_FAULT = 8  # a non-finite command was replaced by the feedforward
 
 
 class LoopWork(NamedTuple):
@@ -116,9 +112,9 @@ def closed_loop_batch_into(emu, emu_p, est, est_p, cs, kp, lw, ref, normals, uni
     f = J.shape[0]
     bad = 0
     cmd = lw.cmd
-    limits_a = kp.values[_ALIM]
-    limits_v = kp.values[_VLIM]
-    stroke = kp.values[_STROKE]
+    limits_a = kp.values[KP_ALIM]
+    limits_v = kp.values[KP_VLIM]
+    stroke = kp.values[KP_STROKE]
     ff_cmd = ref.ff_cmd
     for k in range(ff_cmd.shape[0]):
         fault = 0
@@ -298,6 +294,8 @@ class ClosedLoop:
                 self._kp = kp
                 break
             old[...] = new
+        # the gauge high-pass runs in the loop kernel, before the estimator: its corner too
+        self._lw.gauge_hp[:] = params.highpass.coefficients(self.rig.T).gauge
         self.params, self.compensator = params, comp
 
     def shaper_for(self, trajectory: Trajectory, kind: str | None = None) -> Shaper:
@@ -336,6 +334,23 @@ class ClosedLoop:
     def plan(self) -> TrajectoryPlan | None:
         """The committed plan (None before :meth:`start` or :meth:`commit`)."""
         return self._plan
+
+    @property
+    def feedforward(self):
+        """The committed plan's sampled feedforward (``Feedforward``; None before a start)."""
+        return self._ff
+
+    @property
+    def controller_kernel_params(self):
+        """The controller block's parameter tuple (``ControllerKernelParams``) as the kernel
+        reads it; :meth:`set_parameters` and :meth:`set_controller` update it in place."""
+        return self._kp
+
+    @property
+    def work(self) -> LoopWork:
+        """The loop's own work arrays (the last sample's first-mode input influence ``gamma``
+        among them)."""
+        return self._lw
 
     @property
     def feedforward_time(self) -> float:
@@ -473,9 +488,9 @@ class ClosedLoopRun:
             "correction_max_mm": 1e3 * float(np.max(np.abs(self.corr[:, 0, :]))),
             "correction_velocity_max": float(np.max(np.abs(self.corr[:, 1, :]))),
             "correction_acceleration_max": float(np.max(np.abs(self.corr[:, 2, :]))),
-            "command_saturated_samples": int(np.count_nonzero(self.flags & FLAG_SAT)),
-            "feedthrough_singular_samples": int(np.count_nonzero(self.flags & FLAG_SING)),
-            "fault_samples": int(np.count_nonzero(self.flags & (FLAG_FAULT | FLAG_NONF))),
+            "command_saturated_samples": int(np.count_nonzero(self.flags & FLAG_SATURATED)),
+            "feedthrough_singular_samples": int(np.count_nonzero(self.flags & FLAG_SINGULAR)),
+            "fault_samples": int(np.count_nonzero(self.flags & (FLAG_FAULT | FLAG_NONFINITE))),
             "diverged": bool(diverged),
             "ee_est_error_rms_mm": 1e3 * float(np.sqrt(np.mean(est_err[in_traj] ** 2))),
             "constraint_residual_max": float(np.max(self.residual)),
@@ -666,8 +681,8 @@ def rest_check(config: ClosedLoopConfig, seed: int, duration_s: float = REST_DUR
                      max_error_mm=1e3 * float(np.max(err)) if finite else float("inf"),
                      growth_ratio=growth_ratio(maxima) if finite else float("inf"),
                      window_maxima_mm=tuple(float(1e3 * w) for w in maxima),
-                     saturated_samples=int(np.count_nonzero(fl & FLAG_SAT)),
-                     fault_samples=int(np.count_nonzero(fl & (FLAG_FAULT | FLAG_NONF))))
+                     saturated_samples=int(np.count_nonzero(fl & FLAG_SATURATED)),
+                     fault_samples=int(np.count_nonzero(fl & (FLAG_FAULT | FLAG_NONFINITE))))
 
 
 def is_stable(run: ClosedLoopRun, window_s: float = STABILITY_WINDOW_S,

@@ -30,10 +30,12 @@ import numpy as np
 from estimator_core.motion.trajectories import STOP_MAX_S, STOP_MIN_S, HoldTrajectory
 from estimator_core.params import HOME_POSE, ParameterError
 from estimator_core.tunables import (
+    BOX_GAINS,
     CONTROLLER_MODES,
     FLAG_FAULT,
     FLAG_NONFINITE,
     FLAG_SATURATED,
+    TUNABLES,
     check,
 )
 from server.protocol import (
@@ -82,7 +84,13 @@ class CommandError(ValueError):
     """A command that cannot be applied in the loop's current state."""
 
 
-_HIGHPASS_GAINS = {"velocity_error_hz", "acceleration_hz", "gauge_hz"}
+def _in_block(block: str) -> frozenset[str]:
+    """The tunables that live in the parameter dataclass ``block`` (estimator_core.tunables)."""
+    return frozenset(name for name, t in TUNABLES.items() if t.block == block)
+
+
+_HIGHPASS_GAINS = _in_block("HighPassParameters")
+_ACTUATOR_SETTINGS = _in_block("ActuatorFilterParameters")
 
 
 class LoopCore:
@@ -328,7 +336,7 @@ class LoopCore:
         hp_changes = {k: v for k, v in changes.items() if k in _HIGHPASS_GAINS}
         top = {k: v for k, v in changes.items() if k not in _HIGHPASS_GAINS}
         if allow_unstable is None:
-            allow_unstable = cur.allow_unstable and not ({"P", "D"} & set(changes))
+            allow_unstable = cur.allow_unstable and not (set(BOX_GAINS) & set(changes))
         params = dataclasses.replace(cur, highpass=dataclasses.replace(cur.highpass,
                                                                        **hp_changes),
                                      allow_unstable=allow_unstable, explore=False, **top)
@@ -435,8 +443,8 @@ class LoopCore:
         changes = {name: check(name, v) for name, v in cmd.changes().items()}  # all first
         est = self.loop.estimator
         p = est.params
-        act = {k: v for k, v in changes.items() if k == "sigma_m"}
-        dae = {k: v for k, v in changes.items() if k != "sigma_m"}
+        act = {k: v for k, v in changes.items() if k in _ACTUATOR_SETTINGS}
+        dae = {k: v for k, v in changes.items() if k not in _ACTUATOR_SETTINGS}
         params = dataclasses.replace(p, actuator=dataclasses.replace(p.actuator, **act),
                                      dae=dataclasses.replace(p.dae, **dae))
         est.retune(params)

@@ -233,7 +233,7 @@ def bench_closed_loop(batches: int = DEFAULT_BATCHES, batch: int = DEFAULT_BATCH
     batch = _check_count("batch", batch, 1)
     warmup = _check_count("warmup", warmup, 1)
     loop = _closed_loop()
-    n_line = loop._ff.t.size - 1
+    n_line = loop.feedforward.t.size - 1
     done = 0
 
     def step() -> None:  # timed with its restart, as the loop process would see it
@@ -255,15 +255,15 @@ def bench_controller(batches: int = DEFAULT_BATCHES, batch: int = DEFAULT_BATCH)
     batches = _check_count("batches", batches, 1)
     batch = _check_count("batch", batch, 1)
     loop = _closed_loop()
-    n = loop._ff.t.size - 1
+    n = loop.feedforward.t.size - 1
     e, s, c, p_des, v_des = loop.advance(n)
     del e
-    gamma = np.repeat(loop._lw.gamma[None], n, axis=0)  # recorded per run, constant enough here
+    gamma = np.repeat(loop.work.gamma[None], n, axis=0)  # recorded per run, constant enough here
     cmd_next = np.ascontiguousarray(c.cmd)
     S_est = np.ascontiguousarray(s.drives[:, :, 0])
     corr = np.empty((batch, 3, 2))
     flags = np.empty(batch, dtype=np.int64)
-    kp, cs = loop._kp, loop.state
+    kp, cs = loop.controller_kernel_params, loop.state
     pos = 0
 
     def next_batch() -> tuple[np.ndarray, ...]:
