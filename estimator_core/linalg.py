@@ -184,3 +184,128 @@ def symmetric_eigen_inplace(A, V, w, max_sweeps=50):
     for i in range(n):
         w[i] = A[i, i]
     return sweeps
+
+
+# --- small dense products (allocation-free) ------------------------------------------------
+# Each writes its result into ``out``, which must not alias an input (except where a helper
+# says so). Sums run in index order starting from 0.0 (or from the given start vector), the
+# order of the hand-written loops they replace, so results do not depend on the call site.
+
+
+@njit
+def copy_into(A, out):
+    """out = A (2-D)."""
+    for i in range(A.shape[0]):
+        for j in range(A.shape[1]):
+            out[i, j] = A[i, j]
+
+
+@njit
+def matmul_into(A, B, out):
+    """out = A B: A (n, k), B (k, p), out (n, p)."""
+    n, k = A.shape
+    p = B.shape[1]
+    for i in range(n):
+        for j in range(p):
+            acc = 0.0
+            for r in range(k):
+                acc += A[i, r] * B[r, j]
+            out[i, j] = acc
+
+
+@njit
+def matmul_t_into(A, B, out):
+    """out = A B^T: A (n, k), B (p, k), out (n, p)."""
+    n, k = A.shape
+    p = B.shape[0]
+    for i in range(n):
+        for j in range(p):
+            acc = 0.0
+            for r in range(k):
+                acc += A[i, r] * B[j, r]
+            out[i, j] = acc
+
+
+@njit
+def matmul_tn_into(A, B, out):
+    """out = A^T B: A (k, n), B (k, p), out (n, p)."""
+    k, n = A.shape
+    p = B.shape[1]
+    for i in range(n):
+        for j in range(p):
+            acc = 0.0
+            for r in range(k):
+                acc += A[r, i] * B[r, j]
+            out[i, j] = acc
+
+
+@njit
+def sandwich_into(A, P, out, tmp):
+    """out = A P A^T: A (n, k), P (k, k), out (n, n); tmp (n, k) is scratch. ``out`` may be P
+    itself (P is read only while tmp = A P is formed)."""
+    matmul_into(A, P, tmp)
+    matmul_t_into(tmp, A, out)
+
+
+@njit
+def add_scaled_into(A, B, s, out):
+    """out = A + s B (2-D); ``out`` may be A or B."""
+    for i in range(A.shape[0]):
+        for j in range(A.shape[1]):
+            out[i, j] = A[i, j] + s * B[i, j]
+
+
+@njit
+def symmetrize_into(A, out):
+    """out = (A + A^T) / 2; ``out`` must not be A."""
+    n = A.shape[0]
+    for i in range(n):
+        for j in range(n):
+            out[i, j] = 0.5 * (A[i, j] + A[j, i])
+
+
+@njit
+def matvec_into(A, x, out):
+    """out = A x: A (n, k), x (k,), out (n,)."""
+    for i in range(A.shape[0]):
+        acc = 0.0
+        for j in range(A.shape[1]):
+            acc += A[i, j] * x[j]
+        out[i] = acc
+
+
+@njit
+def matvec_t_into(A, x, out):
+    """out = A^T x: A (k, n), x (k,), out (n,)."""
+    for j in range(A.shape[1]):
+        acc = 0.0
+        for i in range(A.shape[0]):
+            acc += A[i, j] * x[i]
+        out[j] = acc
+
+
+@njit
+def affine_into(x0, A, z, out):
+    """out = x0 + A z, summed from x0[i] on: x0 (n,), A (n, k), z (k,), out (n,); ``out`` may
+    be x0."""
+    for i in range(A.shape[0]):
+        acc = x0[i]
+        for j in range(A.shape[1]):
+            acc += A[i, j] * z[j]
+        out[i] = acc
+
+
+@njit
+def axpy_into(s, x, y):
+    """y += s x (1-D)."""
+    for i in range(x.shape[0]):
+        y[i] += s * x[i]
+
+
+@njit
+def inner(a, b):
+    """a . b (1-D), summed in index order."""
+    acc = 0.0
+    for i in range(a.shape[0]):
+        acc += a[i] * b[i]
+    return acc

@@ -21,12 +21,14 @@ import scipy.linalg as sla
 
 from estimator_core._jit import njit
 from estimator_core.estimation.ukf import (
+    kalman_update_into,
     merwe_weights,
     sigma_points_into,
     unscented_cov_into,
     unscented_mean_into,
 )
 from estimator_core.params import ParameterError
+from estimator_core.tunables import check
 
 
 @dataclass(frozen=True)
@@ -45,7 +47,9 @@ class ActuatorFilterParameters:
     P0_acceleration: float = 1e-1  # m/s^2
 
     def __post_init__(self) -> None:
-        for name in ("alpha", "sigma_m", "sigma_encoder", "T", "P0_position", "P0_velocity",
+        object.__setattr__(self, "sigma_m", check("sigma_m", self.sigma_m,
+                                                  where="ActuatorFilterParameters."))
+        for name in ("alpha", "sigma_encoder", "T", "P0_position", "P0_velocity",
                      "P0_acceleration"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -123,53 +127,55 @@ def singer_ukf_step(x, P, y, m, w):
     """One UKF step (predict with (14), update with (15)) of one drive, in place.
 
     x (3,), P (3, 3); y the encoder reading (NaN: no update). Returns (updated, repairs).
+    The update is the one shared with the DAE UKF (:func:`kalman_update_into`); the 3 x 3
+    products are written out with their sizes, which lets the compiler unroll them (the
+    generic :mod:`~estimator_core.linalg` helpers cost a third of this step here).
     """
     m_F = m.F
     m_Q = m.Q
-    m_Wc = m.Wc
-    m_Wm = m.Wm
-    w_L = w.L
-    w_Pm = w.Pm
-    w_Pxy = w.Pxy
-    w_Pyy = w.Pyy
     w_X = w.X
     w_Xf = w.Xf
     w_Y = w.Y
     w_xm = w.xm
+    w_Pm = w.Pm
     w_ym = w.ym
-    repairs = sigma_points_into(x, P, m.scale, w_L, w_X, 1e-30)
+    w_Pyy = w.Pyy
+    # (14) for every sigma point, X_f = X F^T; prior mean and covariance + Q
+    repairs = sigma_points_into(x, P, m.scale, w.L, w_X, 1e-30)
     for i in range(7):
         for a in range(3):
             acc = 0.0
             for b in range(3):
                 acc += m_F[a, b] * w_X[i, b]
             w_Xf[i, a] = acc
-    unscented_mean_into(w_Xf, m_Wm, w_xm)
-    unscented_cov_into(w_Xf, w_xm, w_Xf, w_xm, m_Wc, w_Pm)
+    unscented_mean_into(w_Xf, m.Wm, w_xm)
+    unscented_cov_into(w_Xf, w_xm, w_Xf, w_xm, m.Wc, w_Pm)
     for a in range(3):
         for b in range(3):
             w_Pm[a, b] += m_Q[a, b]
-    # new sigma points from the prior (as filterpy and the paper do)
-    repairs += sigma_points_into(w_xm, w_Pm, m.scale, w_L, w_X, 1e-30)
-    if not np.isfinite(y):
-        for a in range(3):
-            x[a] = w_xm[a]
-            for b in range(3):
-                P[a, b] = w_Pm[a, b]
-        return False, repairs
+    # new sigma points from the prior (as filterpy and the paper do); output (15): Y = s
+    repairs += sigma_points_into(w_xm, w_Pm, m.scale, w.L, w_X, 1e-30)
     for i in range(7):
         w_Y[i, 0] = w_X[i, 0]
-    unscented_mean_into(w_Y, m_Wm, w_ym)
-    unscented_cov_into(w_Y, w_ym, w_Y, w_ym, m_Wc, w_Pyy)
-    S = w_Pyy[0, 0] + m.R
-    unscented_cov_into(w_X, w_xm, w_Y, w_ym, m_Wc, w_Pxy)
-    nu = y - w_ym[0]
+    unscented_mean_into(w_Y, m.Wm, w_ym)
+    unscented_cov_into(w_Y, w_ym, w_Y, w_ym, m.Wc, w_Pyy)
+    w_Pyy[0, 0] += m.R  # S = Pyy + R
+    unscented_cov_into(w_X, w_xm, w_Y, w_ym, m.Wc, w.Pxy)
+    # the update of the prior (a NaN reading is not accepted: the prior stays)
     for a in range(3):
-        x[a] = w_xm[a] + w_Pxy[a, 0] / S * nu
-    for a in range(3):
+        x[a] = w_xm[a]
         for b in range(3):
-            P[a, b] = w_Pm[a, b] - w_Pxy[a, 0] * w_Pxy[b, 0] / S
-    return True, repairs
+            P[a, b] = w_Pm[a, b]
+    # work of the update from arrays free by now (no new fields: a larger ActuatorWork made
+    # the whole estimator step 40 % slower, see kalman_update_into): the reading and its
+    # innovation in Y[0], the gating decision in Y[1], S_a in Pyy, G in Pxy, L in L
+    y_arr = w_Y[0]
+    accept = w_Y[1]
+    y_arr[0] = y
+    accept[0] = 1.0 if np.isfinite(y) else 0.0
+    used, _ = kalman_update_into(x, P, w_ym, y_arr, w_Pyy, w.Pxy, accept, w_Pyy, w.L, w.Pxy,
+                                 y_arr)
+    return used > 0, repairs
 
 
 @njit

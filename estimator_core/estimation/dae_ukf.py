@@ -13,6 +13,15 @@ Per step k, with the closed estimate x_hat = [q, q'] of step k-1 as expansion po
 5. Posterior z+, P+ (standard UKF update over the gauges that pass the gate), (11), then
    Newton-Raphson (12)-(13) on position and velocity constraints at the drive state of step k.
 
+Each group of equations is one kernel, called in this order by :func:`dae_ukf_step`:
+:func:`tangent_projection` (4) (with :func:`prepare_projection` for (6b) and
+:func:`residual_mode_curvature` for (10)), :func:`origin_sigma_points` and
+:func:`tangent_point_into` (8), :func:`time_update` (6), :func:`remap_sigma_points` (9),
+:func:`output_sigma_points` (10), :func:`gate_innovations` and the Kalman update shared with
+the actuator filters (:func:`~estimator_core.estimation.ukf.kalman_update_into`),
+:func:`posterior_into` (11), :func:`~estimator_core.model.dynamics.close_constraints_inplace`
+(12)-(13).
+
 Covariance transport: P lives in the tangent basis J_c of its expansion point. When the next
 step's basis J_c' differs, P is mapped by T = J_c'^T J_c (for [xi, xi'] alike): the tangent-space
 covariance seen in q coordinates, J P J^T, is projected onto the new tangent space. For `pinned`
@@ -33,13 +42,24 @@ import numpy as np
 
 from estimator_core._jit import njit
 from estimator_core.estimation.ukf import (
-    cholesky_into,
+    kalman_update_into,
     merwe_weights,
     sigma_points_into,
     unscented_cov_into,
     unscented_mean_into,
 )
-from estimator_core.linalg import invert_into
+from estimator_core.linalg import (
+    add_scaled_into,
+    affine_into,
+    copy_into,
+    inner,
+    invert_into,
+    matmul_into,
+    matmul_tn_into,
+    matvec_into,
+    sandwich_into,
+    symmetrize_into,
+)
 from estimator_core.model.dynamics import (
     close_constraints_inplace,
     constraint_velocity_terms_into,
@@ -53,6 +73,7 @@ from estimator_core.model.dynamics import (
 )
 from estimator_core.model.modes import MAX_MODES, MODE_FAMILIES
 from estimator_core.params import ParameterError
+from estimator_core.tunables import check
 
 INTEGRATORS = ("euler", "rk4")
 _ONE = np.ones(1, dtype=np.int64)
@@ -104,13 +125,11 @@ class DaeUkfParameters:
             if not g or len(set(g)) != len(g) or any(
                     not isinstance(i, int) or i < 0 for i in g):
                 raise ParameterError(f"gauges must be distinct gauge indices >= 0, got {g!r}")
-        if self.q_velocity is not None:
-            v = self.q_velocity
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ParameterError(f"DaeUkfParameters.q_velocity must be finite and > 0 "
-                                     f"(or None for the family's default), got {v!r}")
-        for name in ("q_position", "q_offset", "sigma_kappa", "gate",
-                     "P0_position", "P0_velocity", "P0_offset", "newton_tolerance", "T",
+        for name in ("q_position", "q_velocity", "q_offset", "sigma_kappa"):  # tunables
+            v = getattr(self, name)
+            if not (name == "q_velocity" and v is None):  # None: the family's default
+                object.__setattr__(self, name, check(name, v, where="DaeUkfParameters."))
+        for name in ("gate", "P0_position", "P0_velocity", "P0_offset", "newton_tolerance", "T",
                      "covariance_floor"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -239,19 +258,20 @@ class UkfWork(NamedTuple):
     sw: StageWork
     L: np.ndarray  # (N, N)
     X: np.ndarray  # (2N+1, N) sigma points
-    Xf: np.ndarray  # (2N+1, N) propagated
-    zm: np.ndarray  # (N,) prior mean
+    Xf: np.ndarray  # (2N+1, N) propagated; then q_e of the re-mapped sigma points (9) in
+    # its first m columns (no field of its own: a larger work tuple slowed the whole step)
+    zm: np.ndarray  # (N,) prior mean, then posterior
     zero: np.ndarray  # (N,)
-    Pm: np.ndarray  # (N, N) prior covariance
+    Pm: np.ndarray  # (N, N) prior covariance, then posterior
     Y: np.ndarray  # (2N+1, nb)
     ym: np.ndarray  # (nb,)
-    Pyy: np.ndarray  # (nb, nb)
+    Pyy: np.ndarray  # (nb, nb) output covariance, then S = Pyy + R
     Pzy: np.ndarray  # (N, nb)
     T2: np.ndarray  # (N, N) transport
     tmpNN: np.ndarray  # (N, N)
     Sa: np.ndarray  # (nb, nb)
     Ka: np.ndarray  # (N, nb)
-    nu: np.ndarray  # (nb,)
+    nu: np.ndarray  # (nb,) readings of the used gauges, then their (whitened) innovations
     acc: np.ndarray  # (nb,) accepted flags as float
     Gq: np.ndarray  # (2, f)
     Gvq: np.ndarray  # (2, f)
@@ -286,48 +306,97 @@ def make_work(f, nb, ng):
                    np.zeros(2), np.zeros(ns, dtype=np.int64))
 
 
+# --- (4): projection -------------------------------------------------------------------------
+
+
+@njit
+def transport_covariance(P, J_new, J_old, m, T2, w_tmpNN):
+    """P <- T2 P T2^T with T2 = blockdiag(J_new^T J_old, J_new^T J_old, I) (in place)."""
+    N = P.shape[0]
+    for i in range(N):
+        for j in range(N):
+            T2[i, j] = 1.0 if i == j else 0.0
+    matmul_tn_into(J_new, J_old, T2[:m, :m])
+    copy_into(T2[:m, :m], T2[m:2 * m, m:2 * m])
+    sandwich_into(T2, P, P, w_tmpNN)
+
+
+@njit
+def tangent_projection(x, P, J_prev, c, Ct, Qf, Rc, vf, T2, tmp):
+    """(4) at the expansion point x_hat = x: QR of C^T -> [Q_c J_c] into Qf, R_c into Rc
+    (Ct, vf: QR work); P carried from the previous basis J_prev into J_c
+    (:func:`transport_covariance`, T2 and tmp (N, N) work), and J_prev <- J_c."""
+    f = J_prev.shape[0]
+    m = J_prev.shape[1]
+    tangent_basis_into(x[:f], c, Ct, Qf, Rc, vf)
+    Jc = Qf[:, 2:]
+    transport_covariance(P, Jc, J_prev, m, T2, tmp)
+    copy_into(Jc, J_prev)
+
+
 @njit
 def prepare_projection(xhat, Jc, c, w):
     """Once per step: (J^T M J)^{-1} at the expansion point. Only M[0, 0] of M(q) depends on q
     (through q_e^T M_ww q_e), so at any sigma point J^T M J differs from it by the rank-one
     term (M00 - M00_hat) j0 j0^T, j0 = J[0, :], which Sherman-Morrison handles in O(m^2)."""
     f = Jc.shape[0]
-    m = Jc.shape[1]
     M = w.M
     mass_matrix_into(xhat[:f], c, M)
-    MJ = w.MJ
-    A = w.A
-    Ainv = w.Ainv
-    for i in range(f):
-        for j in range(m):
-            acc = 0.0
-            for k in range(f):
-                acc += M[i, k] * Jc[k, j]
-            MJ[i, j] = acc
-    for a in range(m):
-        for b in range(m):
-            acc = 0.0
-            for i in range(f):
-                acc += Jc[i, a] * MJ[i, b]
-            A[a, b] = acc
-    invert_into(A, Ainv)
-    u = w.u_sm
-    su = 0.0
-    for a in range(m):
-        acc = 0.0
-        for b in range(m):
-            acc += Ainv[a, b] * Jc[0, b]
-        u[a] = acc
-        su += Jc[0, a] * acc
+    matmul_into(M, Jc, w.MJ)
+    matmul_tn_into(Jc, w.MJ, w.A)
+    invert_into(w.A, w.Ainv)
+    matvec_into(w.Ainv, Jc[0], w.u_sm)
     w.ref[0] = M[0, 0]
-    w.ref[1] = su
+    w.ref[1] = inner(Jc[0], w.u_sm)
+
+
+# --- (8): sigma points and map ---------------------------------------------------------------
+
+
+@njit
+def tangent_point_into(xhat, Jc, z, q, qd):
+    """The map (8), (9), (11): q = q_hat + J_c xi, q' = q'_hat + J_c xi' for z = [xi, xi', ...]
+    (xhat = [q_hat, q'_hat], 2f)."""
+    f = Jc.shape[0]
+    m = Jc.shape[1]
+    affine_into(xhat[:f], Jc, z[:m], q)
+    affine_into(xhat[f:2 * f], Jc, z[m:2 * m], qd)
+
+
+@njit
+def origin_sigma_points(P, b, scale, floor, L, zero, X, active):
+    """Origin-centred sigma points Z_{k-1} of P^+_{k-1} in z = [xi, xi'] (the offsets about b)
+    into X (zero: the centre, L: Cholesky work), and active: 1 for the rows that move z (the
+    centre and those with a nonzero z part; the offset-only rows share the centre's z
+    trajectory). Returns 1 if P was repaired."""
+    m2 = X.shape[1] - b.shape[0]
+    for i in range(m2):
+        zero[i] = 0.0
+    for i in range(b.shape[0]):
+        zero[m2 + i] = b[i]
+    repairs = sigma_points_into(zero, P, scale, L, X, floor)
+    for i in range(X.shape[0]):
+        moves = 1 if i == 0 else 0
+        for j in range(m2):
+            if X[i, j] != 0.0:
+                moves = 1
+                break
+        active[i] = moves
+    return repairs
+
+
+# --- (6): time update ------------------------------------------------------------------------
 
 
 @njit
 def minimal_rhs_rows(Z, active, xhat, Jc, Qc, Rc, sdd, c, w, OUT):
     """z' of the minimal-coordinate equations (6) at x = x_hat + J~ Z[r] (eq. (8)) for every
     row r with active[r] != 0, into OUT[r]. Needs :func:`prepare_projection` for this step.
-    The last row evaluated leaves M, B, f and Q R^{-T} c'' in w."""
+    The last row evaluated leaves M, B, f and Q R^{-T} c'' in w.
+
+    Runs per sigma point (and RK4 stage): its loops are written out, because a call of a
+    :mod:`~estimator_core.linalg` helper costs about as much as the helper's arithmetic at
+    these sizes (measured: +15 % for the whole step at n_e = 6 with helpers here)."""
     f = Jc.shape[0]
     m = Jc.shape[1]
     qi = w.qi
@@ -445,68 +514,128 @@ def residual_mode_curvature(x, Jc, Qc, Rc, sdd, c, w, use):
 
 
 @njit
-def propagate_sigma_points(Xf, active, xhat, Jc, Qc, Rc, sdd, c, w, sw, T, integrator):
-    """Advance the z part (first 2m columns) of the active sigma points in place, one sample."""
+def time_update(X, Xf, active, xhat, Jc, Qc, Rc, sdd, c, rw, sw, T, integrator, Wm, Wc, Q, zm,
+                Pm):
+    """(6) over one sample for the sigma points X about x_hat (mapped by (8)), with the drive
+    input u = s'' of step k-1: the z part (first 2m columns) of the active rows advanced by
+    forward Euler or classical RK4 into Xf (the inactive rows take the centre's z); prior
+    mean zm and covariance Pm + Q_k. Needs :func:`prepare_projection` and
+    :func:`origin_sigma_points` of this step."""
     m = Jc.shape[1]
     ns = Xf.shape[0]
+    copy_into(X, Xf)
+    Zf = Xf[:, :2 * m]
     K1 = sw.K1
+    minimal_rhs_rows(Xf, active, xhat, Jc, Qc, Rc, sdd, c, rw, K1)
     if integrator == EULER:
-        minimal_rhs_rows(Xf, active, xhat, Jc, Qc, Rc, sdd, c, w, K1)
         for r in range(ns):
             if active[r]:
                 for i in range(2 * m):
                     Xf[r, i] += T * K1[r, i]
-        return
-    K2 = sw.K2
-    K3 = sw.K3
-    K4 = sw.K4
-    Zt = sw.Zt
-    minimal_rhs_rows(Xf, active, xhat, Jc, Qc, Rc, sdd, c, w, K1)
-    for r in range(ns):
-        for i in range(2 * m):
-            Zt[r, i] = Xf[r, i] + 0.5 * T * K1[r, i]
-    minimal_rhs_rows(Zt, active, xhat, Jc, Qc, Rc, sdd, c, w, K2)
-    for r in range(ns):
-        for i in range(2 * m):
-            Zt[r, i] = Xf[r, i] + 0.5 * T * K2[r, i]
-    minimal_rhs_rows(Zt, active, xhat, Jc, Qc, Rc, sdd, c, w, K3)
-    for r in range(ns):
-        for i in range(2 * m):
-            Zt[r, i] = Xf[r, i] + T * K3[r, i]
-    minimal_rhs_rows(Zt, active, xhat, Jc, Qc, Rc, sdd, c, w, K4)
-    for r in range(ns):
-        if active[r]:
-            for i in range(2 * m):
-                Xf[r, i] += T / 6.0 * (K1[r, i] + 2.0 * K2[r, i] + 2.0 * K3[r, i] + K4[r, i])
+    else:
+        K2 = sw.K2
+        K3 = sw.K3
+        K4 = sw.K4
+        Zt = sw.Zt
+        add_scaled_into(Zf, K1, 0.5 * T, Zt)
+        minimal_rhs_rows(Zt, active, xhat, Jc, Qc, Rc, sdd, c, rw, K2)
+        add_scaled_into(Zf, K2, 0.5 * T, Zt)
+        minimal_rhs_rows(Zt, active, xhat, Jc, Qc, Rc, sdd, c, rw, K3)
+        add_scaled_into(Zf, K3, T, Zt)
+        minimal_rhs_rows(Zt, active, xhat, Jc, Qc, Rc, sdd, c, rw, K4)
+        for r in range(ns):
+            if active[r]:
+                for i in range(2 * m):
+                    Xf[r, i] += T / 6.0 * (K1[r, i] + 2.0 * K2[r, i] + 2.0 * K3[r, i]
+                                           + K4[r, i])
+    for i in range(1, ns):
+        if active[i] == 0:
+            for j in range(2 * m):
+                Xf[i, j] = Xf[0, j]
+    unscented_mean_into(Xf, Wm, zm)
+    unscented_cov_into(Xf, zm, Xf, zm, Wc, Pm)
+    add_scaled_into(Pm, Q, 1.0, Pm)
+
+
+# --- (9), (10): re-map and output ------------------------------------------------------------
 
 
 @njit
-def transport_covariance(P, J_new, J_old, m, T2, w_tmpNN):
-    """P <- T2 P T2^T with T2 = blockdiag(J_new^T J_old, J_new^T J_old, I) (in place)."""
-    N = P.shape[0]
-    f = J_new.shape[0]
-    for i in range(N):
-        for j in range(N):
-            T2[i, j] = 1.0 if i == j else 0.0
-    for a in range(m):
-        for b in range(m):
-            acc = 0.0
-            for i in range(f):
-                acc += J_new[i, a] * J_old[i, b]
-            T2[a, b] = acc
-            T2[m + a, m + b] = acc
-    for i in range(N):
-        for j in range(N):
-            acc = 0.0
-            for k in range(N):
-                acc += T2[i, k] * P[k, j]
-            w_tmpNN[i, j] = acc
-    for i in range(N):
-        for j in range(N):
-            acc = 0.0
-            for k in range(N):
-                acc += w_tmpNN[i, k] * T2[j, k]
-            P[i, j] = acc
+def remap_sigma_points(x, Jc, zm, Pm, scale, floor, L, X, QE):
+    """New sigma points Z~_k of the prior (zm, Pm) into X (L: Cholesky work) and the map (9)
+    to the elastic coordinates the output needs: QE[i] = q_hat_e + (J_c xi_i)_e
+    (x = x_hat). Returns 1 if P_k^- was repaired."""
+    f = Jc.shape[0]
+    m = Jc.shape[1]
+    repairs = sigma_points_into(zm, Pm, scale, L, X, floor)
+    for i in range(X.shape[0]):  # per sigma point: loops written out (see minimal_rhs_rows)
+        for e in range(f - 2):
+            qe = x[2 + e]
+            for j in range(m):
+                qe += Jc[2 + e, j] * X[i, j]
+            QE[i, e] = qe
+    return repairs
+
+
+@njit
+def output_sigma_points(X, QE, zm, C_out, d, gauge_index, Wm, Wc, R, Y, ym, Pyy, Pzy):
+    """Output (10) of the re-mapped sigma points (X, their q_e in QE): the curvature at the
+    used gauges, kappa = b + C_kappa q_e + d (d: the left-out modes' quasi-static curvature at
+    every gauge), into Y; the predicted output ym, the innovation covariance Pyy + R into Pyy
+    and the cross covariance Pzy (zm: the sigma points' mean)."""
+    nb = Y.shape[1]
+    m2 = X.shape[1] - nb
+    ne = QE.shape[1]
+    for i in range(X.shape[0]):  # per sigma point: loops written out (see minimal_rhs_rows)
+        for gi in range(nb):
+            acc = X[i, m2 + gi]
+            for e in range(ne):
+                acc += C_out[gi, e] * QE[i, e]
+            Y[i, gi] = acc + d[gauge_index[gi]]
+    unscented_mean_into(Y, Wm, ym)
+    unscented_cov_into(Y, ym, Y, ym, Wc, Pyy)
+    unscented_cov_into(X, zm, Y, ym, Wc, Pzy)
+    add_scaled_into(Pyy, R, 1.0, Pyy)
+
+
+# --- gated update, (11) ----------------------------------------------------------------------
+
+
+@njit
+def gate_innovations(y, gauge_index, gate, ym, S, yu, acc):
+    """Per-gauge innovation gate: the used gauges' readings y[gauge_index] into yu and
+    acc[g] = 1.0 where |y_g - ym_g| <= gate sqrt(S_gg) (S: innovation covariance), else 0.0;
+    NaN (non-finite) readings are missing. Returns (accepted, gated, missing)."""
+    n_acc = 0
+    n_gated = 0
+    n_missing = 0
+    for gi in range(ym.shape[0]):
+        yg = y[gauge_index[gi]]
+        yu[gi] = yg
+        if not np.isfinite(yg):
+            acc[gi] = 0.0
+            n_missing += 1
+            continue
+        nu = yg - ym[gi]
+        if nu * nu > gate * gate * S[gi, gi]:
+            acc[gi] = 0.0
+            n_gated += 1
+            continue
+        acc[gi] = 1.0
+        n_acc += 1
+    return n_acc, n_gated, n_missing
+
+
+@njit
+def posterior_into(x, Jc, zm, Pm, P, b):
+    """Posterior of the step: P <- P+ (Pm symmetrised), b <- the offsets of z+ = zm, and the
+    start value (11) x_{k,0} = x_hat + J~ z+ in place of x = x_hat."""
+    f = Jc.shape[0]
+    symmetrize_into(Pm, P)
+    m2 = zm.shape[0] - b.shape[0]
+    for i in range(b.shape[0]):
+        b[i] = zm[m2 + i]
+    tangent_point_into(x, Jc, zm, x[:f], x[f:2 * f])
 
 
 class StepHealth(NamedTuple):
@@ -523,181 +652,56 @@ class StepHealth(NamedTuple):
 
 @njit
 def dae_ukf_step(x, P, b, J_prev, sdd_prev, s_k, sd_k, y, c, t, w):
-    """One DAE UKF step in place (x = [q, q'] (2f), P (N, N), b (nb,), J_prev (f, m)).
+    """One DAE UKF step in place (x = [q, q'] (2f), P (N, N), b (nb,), J_prev (f, m)), Fig. 2:
+
+    1. (4) QR of C^T at x_hat = x, P into the new tangent basis: :func:`tangent_projection`;
+       (J_c^T M J_c)^{-1} for (6b): :func:`prepare_projection`; the left-out modes'
+       quasi-static curvature for (10): :func:`residual_mode_curvature`.
+    2. Origin-centred sigma points Z_{k-1} of (8): :func:`origin_sigma_points`.
+    3. Time update (6) through the map (8) (:func:`tangent_point_into`), prior z_k^-,
+       P_k^- + Q_k: :func:`time_update`.
+    4. New sigma points and the re-map (9): :func:`remap_sigma_points`.
+    5. Output (10), predicted output, S = Pyy + R, Pzy: :func:`output_sigma_points`.
+    6. Gated update: the per-gauge gate (:func:`gate_innovations`), then the Kalman update
+       over the accepted gauges (:func:`~estimator_core.estimation.ukf.kalman_update_into`).
+    7. Posterior P+, b+ and the start value (11) in x: :func:`posterior_into`.
+    8. Closure (12)-(13) at the drive state of step k, Q_c and R_c of (4) held fixed:
+       :func:`~estimator_core.model.dynamics.close_constraints_inplace`.
+
+    The kernels take the arrays they use, not the work tuples: every array a call carries is
+    passed as its fields, so handing a kernel the whole UkfWork (60 arrays) costs more than
+    the kernel's own arithmetic at n_e = 1.
 
     sdd_prev: drive acceleration of step k-1 (the input u of the time step; the drive
     velocity enters (6) only through c', which J_c^T Q_c = 0 removes);
     s_k, sd_k: drive position and velocity of step k (closure); y: all gauge readings at k.
     Returns the step's health figures (see :class:`StepHealth`).
     """
-    t_C_out = t.C_out
-    t_Q = t.Q
-    t_R = t.R
-    t_Wc = t.Wc
-    t_Wm = t.Wm
-    t_gauge_index = t.gauge_index
-    w_Ka = w.Ka
-    w_L = w.L
-    w_Pm = w.Pm
-    w_Pyy = w.Pyy
-    w_Pzy = w.Pzy
-    w_Sa = w.Sa
-    w_X = w.X
-    w_Xf = w.Xf
-    w_Y = w.Y
-    w_acc = w.acc
-    rw = w.rw
-    w_d = rw.d
-    w_nu = w.nu
-    w_qdi = rw.qdi
-    w_qi = rw.qi
-    w_ym = w.ym
-    w_zero = w.zero
-    w_zm = w.zm
     f = J_prev.shape[0]
-    m = f - 2
-    nb = b.shape[0]
-    N = 2 * m + nb
-    ns = 2 * N + 1
-    q = x[:f]
-    tangent_basis_into(q, c, w.Ct, w.Qf, w.Rc, w.vf)
+    rw = w.rw
+    tangent_projection(x, P, J_prev, c, w.Ct, w.Qf, w.Rc, w.vf, w.T2, w.tmpNN)  # (4)
     Qc = w.Qf[:, :2]
     Jc = w.Qf[:, 2:]
     Rc = w.Rc
-    transport_covariance(P, Jc, J_prev, m, w.T2, w.tmpNN)
-    for i in range(f):
-        for j in range(m):
-            J_prev[i, j] = Jc[i, j]
-    # sigma points about z = 0 (offsets about b)
-    for i in range(2 * m):
-        w_zero[i] = 0.0
-    for i in range(nb):
-        w_zero[2 * m + i] = b[i]
-    repairs = sigma_points_into(w_zero, P, t.scale, w_L, w_X, t.floor)
-    prepare_projection(x, Jc, c, rw)
-    residual_mode_curvature(x, Jc, Qc, Rc, sdd_prev, c, rw, t.static_correction)
-    # time step (the offset-only sigma points share the centre's z trajectory)
-    active = w.active
-    for i in range(ns):
-        for j in range(N):
-            w_Xf[i, j] = w_X[i, j]
-        moves = 1 if i == 0 else 0
-        for j in range(2 * m):
-            if w_X[i, j] != 0.0:
-                moves = 1
-                break
-        active[i] = moves
-    propagate_sigma_points(w_Xf, active, x, Jc, Qc, Rc, sdd_prev, c, rw, w.sw, t.T,
-                           t.integrator)
-    for i in range(1, ns):
-        if active[i] == 0:
-            for j in range(2 * m):
-                w_Xf[i, j] = w_Xf[0, j]
-    unscented_mean_into(w_Xf, t_Wm, w_zm)
-    unscented_cov_into(w_Xf, w_zm, w_Xf, w_zm, t_Wc, w_Pm)
-    for i in range(N):
-        for j in range(N):
-            w_Pm[i, j] += t_Q[i, j]
-    # new sigma points, map (9), output (10)
-    repairs += sigma_points_into(w_zm, w_Pm, t.scale, w_L, w_X, t.floor)
-    for i in range(ns):
-        for gi in range(nb):
-            acc = w_X[i, 2 * m + gi]
-            for e in range(m):
-                # q_e of sigma point i: q_hat_e + (J xi)_e
-                qe = x[2 + e]
-                for j in range(m):
-                    qe += Jc[2 + e, j] * w_X[i, j]
-                acc += t_C_out[gi, e] * qe
-            w_Y[i, gi] = acc + w_d[t_gauge_index[gi]]
-    unscented_mean_into(w_Y, t_Wm, w_ym)
-    unscented_cov_into(w_Y, w_ym, w_Y, w_ym, t_Wc, w_Pyy)
-    unscented_cov_into(w_X, w_zm, w_Y, w_ym, t_Wc, w_Pzy)
-    # gate each gauge; NaN readings are missing
-    n_acc = 0
-    n_gated = 0
-    n_missing = 0
-    for gi in range(nb):
-        yg = y[t_gauge_index[gi]]
-        if not np.isfinite(yg):
-            w_acc[gi] = 0.0
-            n_missing += 1
-            continue
-        S = w_Pyy[gi, gi] + t_R[gi, gi]
-        nu = yg - w_ym[gi]
-        if nu * nu > t.gate * t.gate * S:
-            w_acc[gi] = 0.0
-            n_gated += 1
-            continue
-        w_acc[gi] = 1.0
-        w_nu[n_acc] = nu
-        n_acc += 1
+    prepare_projection(x, Jc, c, rw)  # (J^T M J)^{-1} of (6b)
+    residual_mode_curvature(x, Jc, Qc, Rc, sdd_prev, c, rw, t.static_correction)  # in (10)
+    repairs = origin_sigma_points(P, b, t.scale, t.floor, w.L, w.zero, w.X, w.active)  # (8)
+    time_update(w.X, w.Xf, w.active, x, Jc, Qc, Rc, sdd_prev, c, rw, w.sw, t.T, t.integrator,
+                t.Wm, t.Wc, t.Q, w.zm, w.Pm)  # (8), (6)
+    QE = w.Xf[:, :Jc.shape[1]]  # free once the prior is formed
+    repairs += remap_sigma_points(x, Jc, w.zm, w.Pm, t.scale, t.floor, w.L, w.X, QE)  # (9)
+    output_sigma_points(w.X, QE, w.zm, t.C_out, rw.d, t.gauge_index, t.Wm, t.Wc, t.R, w.Y,
+                        w.ym, w.Pyy, w.Pzy)  # (10)
+    n_acc, n_gated, n_missing = gate_innovations(y, t.gauge_index, t.gate, w.ym, w.Pyy, w.nu,
+                                                 w.acc)
     nis = np.nan
-    # posterior over the accepted gauges
     if n_acc > 0:
-        ia = 0
-        for gi in range(nb):
-            if w_acc[gi] == 0.0:
-                continue
-            ja = 0
-            for gj in range(nb):
-                if w_acc[gj] == 0.0:
-                    continue
-                w_Sa[ia, ja] = w_Pyy[gi, gj] + t_R[gi, gj]
-                ja += 1
-            for r in range(N):
-                w_Ka[r, ia] = w_Pzy[r, gi]
-            ia += 1
-    # K = Pzy_a Sa^{-1} through the Cholesky factor of Sa (PD: R > 0)
-    if n_acc > 0 and not cholesky_into(w_Sa[:n_acc, :n_acc], w_L[:n_acc, :n_acc]):
-        n_acc = 0
-    if n_acc > 0:
-        Lc = w_L[:n_acc, :n_acc]
-        # whitened innovation e = L^{-1} nu (in place on nu); NIS = e.e
-        nis = 0.0
-        for i in range(n_acc):
-            s = w_nu[i]
-            for k in range(i):
-                s -= Lc[i, k] * w_nu[k]
-            w_nu[i] = s / Lc[i, i]
-            nis += w_nu[i] * w_nu[i]
-        # G = Pzy_a L^{-T} (N x n_acc): z+ = zm + G e, P+ = Pm - G G^T
-        for r in range(N):
-            for i in range(n_acc):
-                s = w_Ka[r, i]
-                for k in range(i):
-                    s -= w_Ka[r, k] * Lc[i, k]
-                w_Ka[r, i] = s / Lc[i, i]
-        for r in range(N):
-            acc = 0.0
-            for i in range(n_acc):
-                acc += w_Ka[r, i] * w_nu[i]
-            w_zm[r] += acc
-        for r in range(N):
-            for s_ in range(N):
-                acc = 0.0
-                for i in range(n_acc):
-                    acc += w_Ka[r, i] * w_Ka[s_, i]
-                w_Pm[r, s_] -= acc
-    for i in range(N):
-        for j in range(N):
-            P[i, j] = 0.5 * (w_Pm[i, j] + w_Pm[j, i])
-    for i in range(nb):
-        b[i] = w_zm[2 * m + i]
-    # (11): x_{k,0} = x_hat + J~ z+, then Newton (12)-(13) at the drive state of step k
-    for i in range(f):
-        a = 0.0
-        d = 0.0
-        for j in range(m):
-            a += Jc[i, j] * w_zm[j]
-            d += Jc[i, j] * w_zm[m + j]
-        w_qi[i] = x[i] + a
-        w_qdi[i] = x[f + i] + d
-    it, rp, rv, ok = close_constraints_inplace(w_qi, w_qdi, s_k, sd_k, Qc, Rc, c,
-                                               t.newton_iterations, t.newton_tolerance, w.r2)
-    for i in range(f):
-        x[i] = w_qi[i]
-        x[f + i] = w_qdi[i]
+        n_acc, nis = kalman_update_into(w.zm, w.Pm, w.ym, w.nu, w.Pyy, w.Pzy, w.acc, w.Sa, w.L,
+                                        w.Ka, w.nu)
+    posterior_into(x, Jc, w.zm, w.Pm, P, b)  # (11)
+    it, rp, rv, ok = close_constraints_inplace(x[:f], x[f:], s_k, sd_k, Qc, Rc, c,
+                                               t.newton_iterations, t.newton_tolerance,
+                                               w.r2)  # (12)-(13)
     return rp, rv, it, ok, nis, n_acc, n_gated, n_missing, repairs
 
 
@@ -731,19 +735,15 @@ def ee_estimate_into(x, P, s, sd, Ps, c, Jc_q, w, out_p, out_v, cov):  # w: UkfW
     # c_s = [[1, -1], [0, 0]] -> R^{-T} c_s columns: R^{-T} e_x and -R^{-T} e_x
     v0 = 1.0 / Rc[0, 0]
     v1 = -Rc[0, 1] * v0 / Rc[1, 1]
-    # G for the state: rows [p; v] (4), columns z = [xi (m), xi' (m)]
-    cov[:, :] = 0.0
+    # G for the state: rows [p; v] (4), columns z = [xi (m), xi' (m)]:
+    # G_z = [[G_q J, 0], [G_vq J, G_q J]]
     Gz = w.Gz
+    matmul_into(Gq, Jc_q, Gz[:2, :m])
+    matmul_into(Gvq, Jc_q, Gz[2:, :m])
+    copy_into(Gz[:2, :m], Gz[2:, m:])
     for r in range(2):
         for j in range(m):
-            a = 0.0
-            bv = 0.0
-            for i in range(f):
-                a += Gq[r, i] * Jc_q[i, j]
-                bv += Gvq[r, i] * Jc_q[i, j]
-            Gz[r, j] = a
-            Gz[2 + r, j] = bv
-            Gz[2 + r, m + j] = a
+            Gz[r, m + j] = 0.0
     for r in range(4):
         for s_ in range(4):
             acc = 0.0
@@ -780,5 +780,3 @@ def ee_estimate_into(x, P, s, sd, Ps, c, Jc_q, w, out_p, out_v, cov):  # w: UkfW
                     for j in range(2):
                         acc += Gs[r, i] * Ps[d, i, j] * Gs[s_, j]
                 cov[r, s_] += acc
-
-

@@ -1,5 +1,7 @@
 """Unscented transform primitives (numba), shared by the actuator filters and the DAE UKF.
 
+The measurement update of both, :func:`kalman_update_into`, is one kernel too.
+
 Sigma points and weights follow Van der Merwe's scaled form, exactly as filterpy's
 ``MerweScaledSigmaPoints`` (sigma 0 = mean, then mean + columns of the lower Cholesky factor of
 (n + lambda) P, then mean minus them), so filterpy can serve as the oracle in the tests.
@@ -13,7 +15,7 @@ from typing import NamedTuple
 import numpy as np
 
 from estimator_core._jit import njit
-from estimator_core.linalg import symmetric_eigen_inplace
+from estimator_core.linalg import symmetric_eigen_inplace, symmetrize_into
 from estimator_core.params import ParameterError
 
 
@@ -75,9 +77,7 @@ def repair_covariance(P, floor, S, V, w):
     Returns the number of eigenvalues that were clipped.
     """
     n = P.shape[0]
-    for i in range(n):
-        for j in range(n):
-            S[i, j] = 0.5 * (P[i, j] + P[j, i])
+    symmetrize_into(P, S)
     symmetric_eigen_inplace(S, V, w)
     clipped = 0
     for i in range(n):
@@ -146,3 +146,74 @@ def unscented_cov_into(X, mean_x, Y, mean_y, Wc, out):
             da = w * (X[i, a] - mean_x[a])
             for b in range(ny):
                 out[a, b] += da * (Y[i, b] - mean_y[b])
+
+
+@njit
+def kalman_update_into(x, P, ym, y, S, Pxy, accept, Sa, La, G, e):
+    """Kalman measurement update in place over the outputs j with accept[j] != 0:
+    x <- x + K (y - ym), P <- P - K S_a K^T with K = Pxy_a S_a^{-1} (the UKF update with the
+    unscented predicted output ym, innovation covariance S = Pyy + R and cross covariance Pxy;
+    for a linear model, Pxy = P H^T and S = H P H^T + R, the textbook Kalman update).
+
+    x (n,), P (n, n): predicted mean and covariance in, posterior out. ym, y, accept (ny,):
+    predicted output, measurement (read only where accepted: NaN elsewhere is fine), gating
+    decision; S (ny, ny), Pxy (n, ny). Work, overwritten: Sa, La (ny, ny), G (n, ny), e (ny,);
+    the compaction runs in index order, so Sa may be S, G may be Pxy and e may be y (all then
+    overwritten). K is applied through the Cholesky factor L of S_a (S_a must be positive
+    definite): whitened innovation e = L^{-1} nu, G = Pxy_a L^{-T}, x += G e, P -= G G^T.
+
+    Returns (number of outputs used, NIS nu^T S_a^{-1} nu); (0, NaN) and x, P unchanged if
+    none is accepted or S_a is not positive definite.
+    """
+    ny = ym.shape[0]
+    n = x.shape[0]
+    na = 0
+    for gi in range(ny):  # the accepted outputs, compacted: nu, S_a, Pxy_a
+        if accept[gi] == 0.0:
+            continue
+        e[na] = y[gi] - ym[gi]
+        ja = 0
+        for gj in range(ny):
+            if accept[gj] == 0.0:
+                continue
+            Sa[na, ja] = S[gi, gj]
+            ja += 1
+        for r in range(n):
+            G[r, na] = Pxy[r, gi]
+        na += 1
+    if na == 0:
+        return 0, np.nan
+    if na == 1:  # the 1 x 1 factor without the call (the actuator filters, n_e = 1)
+        if not Sa[0, 0] > 0.0:
+            return 0, np.nan
+        La[0, 0] = np.sqrt(Sa[0, 0])
+    elif not cholesky_into(Sa[:na, :na], La[:na, :na]):
+        return 0, np.nan
+    Lc = La[:na, :na]
+    # whitened innovation e = L^{-1} nu (forward substitution in place); NIS = e . e
+    nis = 0.0
+    for i in range(na):
+        s = e[i]
+        for k in range(i):
+            s -= Lc[i, k] * e[k]
+        e[i] = s / Lc[i, i]
+        nis += e[i] * e[i]
+    # G = Pxy_a L^{-T}: solve G L^T = Pxy_a row by row (in place)
+    for r in range(n):
+        for i in range(na):
+            s = G[r, i]
+            for k in range(i):
+                s -= G[r, k] * Lc[i, k]
+            G[r, i] = s / Lc[i, i]
+    for r in range(n):  # x+ = x + G e
+        acc = 0.0
+        for i in range(na):
+            acc += G[r, i] * e[i]
+        x[r] += acc
+    for r in range(n):  # P+ = P - G G^T
+        for s_ in range(n):
+            acc = 0.0
+            for i in range(na):
+                acc += G[r, i] * G[s_, i]
+            P[r, s_] -= acc
+    return na, nis
