@@ -145,7 +145,12 @@ def test_kernels_below_borrowing_entries_return_no_arrays(tmp_path):
     # kernels are missing from both (a cache entry invalidated by a touched file), the run is
     # repeated on a fresh cache, where every kernel is compiled.
     kernels = _kernels()
-    reach = sorted(_reachable(kernels))
+    # a kernel inlined at every call site (``inline="always"``) has no compiled version of its
+    # own that another caller could share: its code is part of its callers', checked with them
+    # (its callees stay in the reachable set and are probed)
+    inlined = {n for n, (_, node, _) in kernels.items()
+               if any("inline='always'" in ast.unparse(d) for d in node.decorator_list)}
+    reach = sorted(_reachable(kernels) - inlined)
     result = _probe(kernels, reach, dict(os.environ))
     if sum(None in r for r in result.values()) > 2:
         result = _probe(kernels, reach, dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path)))

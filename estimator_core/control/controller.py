@@ -269,7 +269,7 @@ def nearest_table_entry(table_s, s):
     return best
 
 
-@njit
+@njit(inline="always")  # a step of controller_step: inlined, no call cost
 def controller_inputs_finite(p_est, v_est, p_des, v_des, s_est, xi_dot, gamma):
     """True when every input of :func:`controller_step` is finite (a non-finite one must not
     reach the filter states)."""
@@ -281,7 +281,7 @@ def controller_inputs_finite(p_est, v_est, p_des, v_des, s_est, xi_dot, gamma):
     return ok
 
 
-@njit
+@njit(inline="always")  # a step of controller_step: inlined, no call cost
 def pd_demand_into(kp, cs, p_est, v_est, p_des, v_des, u):
     """PD (18) as an end-effector acceleration demand u = P e + D HP(e') per axis (the
     desired acceleration is in the feedforward), then G_c (19) on u if switched on; u (2,).
@@ -296,7 +296,7 @@ def pd_demand_into(kp, cs, p_est, v_est, p_des, v_des, u):
         u[i] = ui
 
 
-@njit
+@njit(inline="always")  # a step of controller_step: inlined, no call cost
 def controller_feedthrough_into(kp, s_est, inputs_ok, D):
     """D_r (17) at the estimated drive positions into D (2, 2): the nearest entry of the
     paper's table, or exact (only for finite inputs). Returns its condition number (inf
@@ -320,7 +320,7 @@ def solve_2x2(D, b0, b1):
     return (D[1, 1] * b0 - D[0, 1] * b1) / det_, (-D[1, 0] * b0 + D[0, 0] * b1) / det_
 
 
-@njit
+@njit(inline="always")  # a step of controller_step: inlined, no call cost
 def feedthrough_inverse(D, cond, cond_max, u):
     """Drive accelerations a_pd = D_r^{-1} u of (18). Returns (a_pd0, a_pd1, singular): an
     ill-conditioned D_r (not cond <= cond_max) is not inverted (zeros, singular True)."""
@@ -330,7 +330,7 @@ def feedthrough_inverse(D, cond, cond_max, u):
     return a0, a1, False
 
 
-@njit
+@njit(inline="always")  # a step of controller_step: inlined, no call cost
 def modal_damping_accelerations(D, cond, cond_max, gamma, xi_dot, K):
     """a_dmp = -K xi'_1 w / (gamma^T w) (beyond the paper): with gamma the first mode's input
     influence of the drive accelerations (xi''_1 = ... + gamma^T s''), the loop adds K to
@@ -353,14 +353,14 @@ def modal_damping_accelerations(D, cond, cond_max, gamma, xi_dot, K):
     return fac * w0, fac * w1
 
 
-@njit
+@njit(inline="always")  # a step of controller_step: inlined, no call cost
 def return_acceleration(wr, s_c, sd_c):
     """The critically damped return to zero a_c = -w_r^2 s_c - 2 w_r s_c' (1 % of a start
     from rest after 6.64 / w_r)."""
     return -wr * wr * s_c - 2.0 * wr * sd_c
 
 
-@njit
+@njit(inline="always")  # a step of controller_step: inlined, no call cost
 def limit_and_integrate(corr, i, a, T, a_max, v_max, stroke, cmd_next):
     """Limit a_c of drive i so that the total command (feedforward cmd_next (3, 2) plus the
     correction) stays within |s''| <= a_max, |s'| <= v_max, |s| <= stroke, integrating

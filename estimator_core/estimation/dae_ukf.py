@@ -321,7 +321,7 @@ def transport_covariance(P, J_new, J_old, m, T2, w_tmpNN):
     sandwich_into(T2, P, P, w_tmpNN)
 
 
-@njit
+@njit(inline="always")  # called once per step: inlined, no call cost
 def tangent_projection(x, P, J_prev, c, Ct, Qf, Rc, vf, T2, tmp):
     """(4) at the expansion point x_hat = x: QR of C^T -> [Q_c J_c] into Qf, R_c into Rc
     (Ct, vf: QR work); P carried from the previous basis J_prev into J_c
@@ -363,7 +363,7 @@ def tangent_point_into(xhat, Jc, z, q, qd):
     affine_into(xhat[f:2 * f], Jc, z[m:2 * m], qd)
 
 
-@njit
+@njit(inline="always")  # called once per step: inlined, no call cost
 def origin_sigma_points(P, b, scale, floor, L, zero, X, active):
     """Origin-centred sigma points Z_{k-1} of P^+_{k-1} in z = [xi, xi'] (the offsets about b)
     into X (zero: the centre, L: Cholesky work), and active: 1 for the rows that move z (the
@@ -513,7 +513,7 @@ def residual_mode_curvature(x, Jc, Qc, Rc, sdd, c, w, use):
     return
 
 
-@njit
+@njit(inline="always")  # called once per step: inlined, no call cost
 def time_update(X, Xf, active, xhat, Jc, Qc, Rc, sdd, c, rw, sw, T, integrator, Wm, Wc, Q, zm,
                 Pm):
     """(6) over one sample for the sigma points X about x_hat (mapped by (8)), with the drive
@@ -560,7 +560,7 @@ def time_update(X, Xf, active, xhat, Jc, Qc, Rc, sdd, c, rw, sw, T, integrator, 
 # --- (9), (10): re-map and output ------------------------------------------------------------
 
 
-@njit
+@njit(inline="always")  # called once per step: inlined, no call cost
 def remap_sigma_points(x, Jc, zm, Pm, scale, floor, L, X, QE):
     """New sigma points Z~_k of the prior (zm, Pm) into X (L: Cholesky work) and the map (9)
     to the elastic coordinates the output needs: QE[i] = q_hat_e + (J_c xi_i)_e
@@ -577,7 +577,7 @@ def remap_sigma_points(x, Jc, zm, Pm, scale, floor, L, X, QE):
     return repairs
 
 
-@njit
+@njit(inline="always")  # called once per step: inlined, no call cost
 def output_sigma_points(X, QE, zm, C_out, d, gauge_index, Wm, Wc, R, Y, ym, Pyy, Pzy):
     """Output (10) of the re-mapped sigma points (X, their q_e in QE): the curvature at the
     used gauges, kappa = b + C_kappa q_e + d (d: the left-out modes' quasi-static curvature at
@@ -601,7 +601,7 @@ def output_sigma_points(X, QE, zm, C_out, d, gauge_index, Wm, Wc, R, Y, ym, Pyy,
 # --- gated update, (11) ----------------------------------------------------------------------
 
 
-@njit
+@njit(inline="always")  # called once per step: inlined, no call cost
 def gate_innovations(y, gauge_index, gate, ym, S, yu, acc):
     """Per-gauge innovation gate: the used gauges' readings y[gauge_index] into yu and
     acc[g] = 1.0 where |y_g - ym_g| <= gate sqrt(S_gg) (S: innovation covariance), else 0.0;
@@ -626,7 +626,7 @@ def gate_innovations(y, gauge_index, gate, ym, S, yu, acc):
     return n_acc, n_gated, n_missing
 
 
-@njit
+@njit(inline="always")  # called once per step: inlined, no call cost
 def posterior_into(x, Jc, zm, Pm, P, b):
     """Posterior of the step: P <- P+ (Pm symmetrised), b <- the offsets of z+ = zm, and the
     start value (11) x_{k,0} = x_hat + J~ z+ in place of x = x_hat."""

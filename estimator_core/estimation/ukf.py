@@ -148,7 +148,7 @@ def unscented_cov_into(X, mean_x, Y, mean_y, Wc, out):
                 out[a, b] += da * (Y[i, b] - mean_y[b])
 
 
-@njit
+@njit(inline="always")  # called once per step: inlined, no call cost
 def kalman_update_into(x, P, ym, y, S, Pxy, accept, Sa, La, G, e):
     """Kalman measurement update in place over the outputs j with accept[j] != 0:
     x <- x + K (y - ym), P <- P - K S_a K^T with K = Pxy_a S_a^{-1} (the UKF update with the
