@@ -22,11 +22,10 @@ from typing import Any
 
 import numpy as np
 
-from estimator_core.controller import CONTROLLER_MODES, FEEDTHROUGH_SOURCES
-from estimator_core.modes import MAX_MODES, MODE_FAMILIES
+from estimator_core.model.modes import MAX_MODES, MODE_FAMILIES
+from estimator_core.motion.trajectories import validate_trajectory
 from estimator_core.params import RigParameters
-from estimator_core.shaping import SHAPER_KINDS
-from estimator_core.trajectories import validate_trajectory
+from estimator_core.tunables import CONTROLLER_MODES, FEEDTHROUGH_SOURCES, SHAPER_KINDS, TUNABLES
 from server.jsonable import jsonable as _jsonable
 from server.planning import TRAJECTORY_TYPES, TrajectorySpec, trajectory_from_spec
 
@@ -187,20 +186,22 @@ def _xy(point: tuple[float, float]) -> str:
 
 
 def _gains_help() -> str:
-    """``--gains`` help from the controller's own bounds and mode defaults (never copied)."""
-    from estimator_core.controller import D_BOUNDS, P_BOUNDS, ControllerParameters
+    """``--gains`` help from the tunables table and the mode defaults (never copied)."""
+    from estimator_core.control.controller import ControllerParameters
 
+    p, d = TUNABLES["P"], TUNABLES["D"]
     paper, both = (ControllerParameters.for_mode(m) for m in ("paper", "paper+damping"))
-    return (f"PD gains in s^-2,s^-1, validated in P in [{P_BOUNDS[0]:g}, {P_BOUNDS[1]:g}] and "
-            f"D in [{D_BOUNDS[0]:g}, {D_BOUNDS[1]:g}] (defaults: paper {paper.P:g},{paper.D:g};"
-            f" paper+damping {both.P:g},{both.D:g})")
+    return (f"PD gains in {p.unit},{d.unit}, validated in P in {p.bounds.text('')} and "
+            f"D in {d.bounds.text('')} (defaults: paper {paper.P:g},{paper.D:g}; "
+            f"paper+damping {both.P:g},{both.D:g})")
 
 
 def _damping_gain_help() -> str:
-    from estimator_core.controller import K_BOUNDS, ControllerParameters
+    from estimator_core.control.controller import ControllerParameters
 
-    return (f"modal damping gain K in s^-1, added to 2 zeta_1 omega_1, in [{K_BOUNDS[0]:g}, "
-            f"{K_BOUNDS[1]:g}] (default {ControllerParameters.for_mode('damping').K:g})")
+    k = TUNABLES["K"]
+    return (f"modal damping gain K in {k.unit}, added to 2 zeta_1 omega_1, in "
+            f"{k.bounds.text('')} (default {ControllerParameters.for_mode('damping').K:g})")
 
 
 def _add_json(parser: argparse.ArgumentParser) -> None:
@@ -304,7 +305,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_value(g, "--damping-gain", type=_finite, default=None, metavar="K",
                help=_damping_gain_help())
     g.add_argument("--allow-unstable-gains", action="store_true",
-                   help="accept --gains outside the validated (stable) box, up to 200; the "
+                   help="accept --gains outside the validated (stable) box, up to "
+                        f"{TUNABLES['P'].unstable_bounds.upper:g}; the "
                         "run reports a warning (e.g. the paper's own 5,20 self-excites here)")
     _add_value(g, "--shaper", choices=SHAPER_KINDS, default="none",
                help="input shaping of the feedforward's path parameter: none, zv, zvd")
@@ -325,7 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_json(p)
     p.set_defaults(func=_cmd_simulate, _parser=p)
 
-    from rig_emulator.closedloop import REST_DURATION_S, REST_SEEDS, STABILITY_D, STABILITY_P
+    from rig_emulator.loop.closedloop import REST_DURATION_S, REST_SEEDS, STABILITY_D, STABILITY_P
 
     grid = (f"P in {{{', '.join(f'{v:g}' for v in STABILITY_P)}}} s^-2 x D in "
             f"{{{', '.join(f'{v:g}' for v in STABILITY_D)}}} s^-1")
@@ -441,9 +443,23 @@ def _print_table(rows: dict[str, Any]) -> None:
         print(f"  {key:<{width}}  {_format(value)}")
 
 
+def _json_result(args: argparse.Namespace, result: dict) -> str:
+    """The ``--json`` text of a result, checked against the command's typed schema
+    (:mod:`server.cli_results`): a key the code and the schema disagree on is a bug, raised here
+    rather than printed as a silent change of the public interface."""
+    from server.cli_results import conformance
+
+    plain = _jsonable(result)
+    problems = conformance(args._parser.prog, plain)
+    if problems:
+        raise RuntimeError(f"{args._parser.prog} --json result does not match its schema in "
+                           "server/cli_results.py: " + "; ".join(problems[:5]))
+    return json.dumps(plain, indent=2, allow_nan=False)
+
+
 def _emit(args: argparse.Namespace, result: dict, text: Callable[[dict], None]) -> None:
     if args.json:
-        print(json.dumps(_jsonable(result), indent=2, allow_nan=False))
+        print(_json_result(args, result))
     else:
         text(result)
 
@@ -510,7 +526,7 @@ def _check_rest_poses(kind: str, traj) -> None:
     """The poses the motion rests at (start, end, every waypoint) first, as the API does: an
     unreachable end point is reported as unreachable, not as the first sample on the way to
     it that comes too close to a singularity. Raises KinematicsError naming the option."""
-    from estimator_core.kinematics import KinematicsError, inverse_kinematics
+    from estimator_core.model.kinematics import KinematicsError, inverse_kinematics
 
     if kind == "line":
         poses = [("--start", traj.start_point), ("--end", traj.end_point)]
@@ -558,8 +574,8 @@ def _check_plot_path(args: argparse.Namespace) -> Path | None:
 
 
 def _cmd_modes(args: argparse.Namespace) -> int:
-    from estimator_core.analysis import drives_locked_modes
-    from estimator_core.modes import modal_basis
+    from estimator_core.model.analysis import drives_locked_modes
+    from estimator_core.model.modes import modal_basis
 
     n_modes = 6 if args.n_modes is None else args.n_modes
     with _stdout_to_stderr(args.json):
@@ -584,8 +600,8 @@ def _cmd_modes(args: argparse.Namespace) -> int:
 
 
 def _emulator_config(args: argparse.Namespace):
-    from rig_emulator.emulator import EmulatorConfig
-    from rig_emulator.sensors import SensorParameters
+    from rig_emulator.plant.emulator import EmulatorConfig
+    from rig_emulator.plant.sensors import SensorParameters
 
     n_modes = 6 if args.n_modes is None else args.n_modes
     try:
@@ -604,8 +620,8 @@ def _emulator_config(args: argparse.Namespace):
 
 
 def _estimator_params(args: argparse.Namespace):
-    from estimator_core.dae_ukf import DaeUkfParameters
-    from estimator_core.estimator import EstimatorParameters
+    from estimator_core.estimation.dae_ukf import DaeUkfParameters
+    from estimator_core.estimation.estimator import EstimatorParameters
 
     try:
         params = EstimatorParameters(dae=DaeUkfParameters(n_modes=args.estimator_modes,
@@ -619,8 +635,8 @@ def _estimator_params(args: argparse.Namespace):
 
 
 def _controller_params(args: argparse.Namespace, mode: str):
-    from estimator_core.controller import ControllerParameters
-    from estimator_core.filters import CompensatorParameters
+    from estimator_core.control.controller import ControllerParameters
+    from estimator_core.control.filters import CompensatorParameters
 
     overrides: dict[str, Any] = {"compensation": not args.no_compensation,
                                  "feedthrough": args.feedthrough,
@@ -657,8 +673,8 @@ _CLOSED_LOOP_KEYS = ("tracking_rms_mm", "settling_time_s", "residual_mm", "corre
 
 
 def _closed_loop_result(trajectory, config, params, ctrl, mode, args):
-    from rig_emulator.closedloop import ClosedLoopConfig, simulate_closed_loop
-    from server.evaluation import evaluate_closed_loop
+    from rig_emulator.loop.closedloop import ClosedLoopConfig, simulate_closed_loop
+    from server.studies.evaluation import evaluate_closed_loop
 
     cfg = ClosedLoopConfig(emulator=config, estimator=params, controller=ctrl, mode=mode,
                            shaper=args.shaper)
@@ -685,8 +701,8 @@ def _reduction(off: float | None, on: float | None) -> float | None:
 
 def record_columns(estimated, run) -> dict[str, np.ndarray]:
     """The ``--record`` CSV's columns, in order: those of the estimated run
-    (``server.evaluation.EstimatedRun``), then the controller's drive corrections of the
-    closed-loop run (``rig_emulator.closedloop.ClosedLoopRun``)."""
+    (``server.studies.evaluation.EstimatedRun``), then the controller's drive corrections of the
+    closed-loop run (``rig_emulator.loop.closedloop.ClosedLoopRun``)."""
     cols = estimated.record_columns()
     n = len(cols["t"])
     cols["s1_corr"] = run.corr[:n, 0, 0]
@@ -695,7 +711,7 @@ def record_columns(estimated, run) -> dict[str, np.ndarray]:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from rig_emulator.openloop import write_csv
+    from rig_emulator.loop.openloop import write_csv
 
     trajectory, traj_echo = _trajectory_from_args(args)
     config, config_echo = _emulator_config(args)
@@ -708,9 +724,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     ctrl, ctrl_echo = _controller_params(args, mode)
     if args.shaper != "none":
         try:
-            from estimator_core.modes import modal_basis
-            from estimator_core.shaping import model_shaper, shaped
-            from estimator_core.trajectories import feedforward
+            from estimator_core.model.modes import modal_basis
+            from estimator_core.motion.shaping import model_shaper, shaped
+            from estimator_core.motion.trajectories import feedforward
 
             basis = modal_basis(config.rig, params.dae.family, params.dae.n_modes)
             feedforward(config.rig, shaped(trajectory, model_shaper(
@@ -738,11 +754,11 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             write_csv(record, record_columns(estimated, run))
         if plot is not None:
             if compare:
-                from server.plots import plot_controller_comparison
+                from server.studies.plots import plot_controller_comparison
 
                 plot_controller_comparison(off_run, run, plot)
             else:
-                from server.plots import plot_estimation
+                from server.studies.plots import plot_estimation
 
                 plot_estimation(estimated, plot)
     result["trajectory"] = traj_echo
@@ -771,9 +787,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _cmd_stability_map(args: argparse.Namespace) -> int:
-    from estimator_core.controller import ControllerParameters
-    from estimator_core.trajectories import default_line
-    from rig_emulator.closedloop import ClosedLoopConfig, stability_map
+    from estimator_core.control.controller import ControllerParameters
+    from estimator_core.motion.trajectories import default_line
+    from rig_emulator.loop.closedloop import ClosedLoopConfig, stability_map
 
     if args.settle_hold < 4.0:
         _fail(args, f"--settle-hold must be >= 4 s to judge the decay, got {args.settle_hold}")
@@ -800,7 +816,7 @@ def _cmd_stability_map(args: argparse.Namespace) -> int:
 
 
 def _cmd_compare_models(args: argparse.Namespace) -> int:
-    from rig_emulator.openloop import compare_models
+    from rig_emulator.loop.openloop import compare_models
 
     trajectory, traj_echo = _trajectory_from_args(args)
     with _stdout_to_stderr(args.json):
@@ -816,7 +832,7 @@ def _cmd_compare_models(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from rig_emulator.bench import DEFAULT_BATCHES, run_benchmarks
+    from server.studies.bench import DEFAULT_BATCHES, run_benchmarks
 
     repeats = DEFAULT_BATCHES if args.repeats is None else args.repeats
     with _stdout_to_stderr(args.json):
@@ -831,7 +847,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _figure_groups(text: str) -> tuple[str, ...]:
-    from server.figures import parse_groups
+    from server.studies.figures import parse_groups
 
     try:
         return parse_groups(text)
@@ -840,7 +856,7 @@ def _figure_groups(text: str) -> tuple[str, ...]:
 
 
 def _cmd_figures(args: argparse.Namespace) -> int:
-    from server import figures
+    from server.studies import figures
 
     def progress(message: str) -> None:
         print(f"figures: {message}", file=sys.stderr, flush=True)
@@ -850,9 +866,8 @@ def _cmd_figures(args: argparse.Namespace) -> int:
     with _stdout_to_stderr(args.json):
         code, summary = figures.run(args.only, args.check, progress, render_only=args.render)
     if args.json:
-        print(json.dumps(_jsonable({k: v for k, v in summary.items()
-                                    if k not in ("text", "timings_text")}), indent=2,
-                         allow_nan=False))
+        print(_json_result(args, {k: v for k, v in summary.items()
+                                  if k not in ("text", "timings_text")}))
     else:
         figures.print_summary(code, summary)
     return code

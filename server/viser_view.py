@@ -5,7 +5,7 @@ estimated / true end-effector markers with bounded trails.
 Runs in the web server process (the parent), never in the real-time loop: a daemon thread
 reads the newest telemetry rows through ``client.reader(start="now")`` (a
 :class:`server.loop.LoopClient`, or anything with that ``reader`` method), computes the
-link shapes with :mod:`estimator_core.link_shape` and updates the viser scene nodes at
+link shapes with :mod:`estimator_core.model.link_shape` and updates the viser scene nodes at
 ``rate_hz`` (25 Hz by default). The mode-shape bases are built once, from the loop's config:
 the truth's ``modal_basis(emulator.truth_rig, emulator.family, emulator.n_modes)`` and the
 estimator's ``modal_basis(emulator.rig, estimator.dae.family, estimator.dae.n_modes)``.
@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from estimator_core.link_shape import (
+from estimator_core.model.link_shape import (
     LinkSampling,
     link_sampling,
     long_link_points,
@@ -58,6 +58,7 @@ from estimator_core.link_shape import (
     sled_points,
 )
 from server.ports import PortUnavailableError, check_port_free
+from server.settings import is_port
 from server.telemetry import CHANNEL_INDEX, SAMPLE_RATE_HZ
 
 log = logging.getLogger(__name__)
@@ -207,7 +208,7 @@ class ViserView:
     """The live 3D view (see the module docstring).
 
     ``client``: has ``reader(start="now") -> RingReader`` (a LoopClient). ``config``: the
-    loop's :class:`rig_emulator.closedloop.ClosedLoopConfig` (only its ``emulator`` and
+    loop's :class:`rig_emulator.loop.closedloop.ClosedLoopConfig` (only its ``emulator`` and
     ``estimator.dae`` fields are read). ``host``/``port``: where viser listens (``port=0``: any
     free port). ``rate_hz``: scene updates per second, in [1, 60]. ``trail_s``: seconds of rig
     time each end-effector trail keeps (0: no trails), sampled at ``trail_hz``.
@@ -230,8 +231,7 @@ class ViserView:
             raise TypeError("client must have a reader(start=...) method (a LoopClient)")
         if not isinstance(host, str) or not host:
             raise ValueError(f"host must be a non-empty string, got {host!r}")
-        if isinstance(port, bool) or not isinstance(port, (int, np.integer)) \
-                or not 0 <= port <= 65535:
+        if not is_port(port, allow_zero=True):
             raise ValueError(f"port must be an integer in [0, 65535] (0: any free port), "
                              f"got {port!r}")
         self.rate_hz = _check_number("rate_hz", rate_hz, *RATE_RANGE)
@@ -260,7 +260,7 @@ class ViserView:
         self._show_truth0 = bool(show_truth)
         self._show_trails0 = bool(show_trails)
 
-        from estimator_core.modes import modal_basis
+        from estimator_core.model.modes import modal_basis
 
         emu = config.emulator
         dae = config.estimator.dae

@@ -4,16 +4,16 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.optimize import curve_fit
 
-from estimator_core import model
-from estimator_core.analysis import drives_locked_modes
-from estimator_core.modes import modal_basis
+from estimator_core.model import dynamics as model
+from estimator_core.model.analysis import drives_locked_modes
+from estimator_core.model.modes import modal_basis
+from estimator_core.motion.trajectories import default_line, feedforward
 from estimator_core.params import ParameterError, RigParameters
-from estimator_core.trajectories import default_line, feedforward
-from rig_emulator.emulator import EmulatorConfig, RigEmulator, rest_command
-from rig_emulator.openloop import feedforward_commands, simulate_open_loop
-from rig_emulator.sensors import SensorNoise, SensorParameters, sensor_sample
+from rig_emulator.loop.openloop import feedforward_commands, simulate_open_loop
+from rig_emulator.plant.emulator import EmulatorConfig, RigEmulator, rest_command
+from rig_emulator.plant.sensors import SensorNoise, SensorParameters, SensorState, sensor_sample
+from server.studies.figure_groups import free_vibration_fit
 
 UNDAMPED = RigParameters(zeta_1=0.0)
 CLEAN = SensorParameters.clean()
@@ -68,29 +68,11 @@ def test_constraints_closed_after_every_sample(family, n, drives):
 
 
 def test_free_vibration_frequency_matches_first_eigenfrequency():
-    cfg = EmulatorConfig(drives="ideal", sensors=CLEAN)
-    emu = RigEmulator(cfg, np.random.default_rng(0))
-    x0 = emu.truth()
-    q = x0.q.copy()
-    q[2] = 0.01
-    emu.reset_state(q, np.zeros_like(q), x0.s, np.zeros(2))
-    n = int(round(40.0 / cfg.rig.T))
-    _, truth = emu.run(np.repeat(rest_command(x0.s)[None], n, axis=0))
-    sl = slice(int(round(1.0 / cfg.rig.T)), None, 8)  # skip 1 s: higher modes decay
-    t = truth.t[sl]
-    y = truth.kappa[sl, 1]
-    f1 = drives_locked_modes(emu.basis).frequencies_hz[0]
-
-    def damped(t, a, zeta_w, f, phi, off):
-        return a * np.exp(-zeta_w * t) * np.cos(2 * np.pi * f * t + phi) + off
-
-    # start from an FFT peak, refine with a damped-sinusoid fit
-    spec = np.abs(np.fft.rfft((y - y.mean()) * np.hanning(y.size)))
-    freqs = np.fft.rfftfreq(y.size, t[1] - t[0])
-    f_fft = freqs[np.argmax(spec)]
-    p, _ = curve_fit(damped, t, y, p0=[np.ptp(y) / 2, 0.1, f_fft, 0.0, 0.0])
-    assert abs(p[2] / f1 - 1) < 5e-3
-    assert abs(p[2] / 2.489 - 1) < 5e-3
+    # the fit the model figures pin (a damped sinusoid on the middle gauge from q_e1 = 0.01)
+    f, zeta, f1 = free_vibration_fit()
+    assert abs(f / f1 - 1) < 5e-3
+    assert abs(f / 2.489 - 1) < 5e-3
+    assert 0.0 < zeta < 0.05
 
 
 def test_stepping_and_batching_give_identical_runs():
@@ -157,6 +139,7 @@ def test_sensor_statistics_follow_the_parameters():
     off0 = offset.copy()
     left = np.zeros(3, dtype=np.int64)
     val = np.zeros(3)
+    state = SensorState(offset, left, val)
     n = 200_000  # 50 s
     normals, uniforms = noise.take(n)
     s = np.array([0.1234567891, -0.05])
@@ -164,7 +147,7 @@ def test_sensor_statistics_follow_the_parameters():
     K = np.empty((n, 3))
     OFF = np.empty((n, 3))
     for k in range(n):
-        S[k], K[k] = sensor_sample(s, np.zeros(3), offset, left, val, normals[k], uniforms[k], arr)
+        S[k], K[k] = sensor_sample(s, np.zeros(3), state, normals[k], uniforms[k], arr)
         OFF[k] = offset
     # encoders: 1 um quantisation, ~1 um noise
     assert np.allclose(S / 1e-6, np.round(S / 1e-6), atol=1e-6)

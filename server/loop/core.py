@@ -13,8 +13,8 @@ refuses switching it on again until ``clear_fault``; saturated samples (flag 1) 
 An exception in the loop step halts stepping (``halted``) but the process keeps its heartbeat
 and keeps answering commands; nothing crashes the process short of a kill.
 
-The hold trajectory the core rests on is :class:`estimator_core.trajectories.HoldTrajectory`;
-the smooth stop is planned by :meth:`rig_emulator.closedloop.ClosedLoop.plan_stop`.
+The hold trajectory the core rests on is :class:`estimator_core.motion.trajectories.HoldTrajectory`;
+the smooth stop is planned by :meth:`rig_emulator.loop.closedloop.ClosedLoop.plan_stop`.
 """
 
 from __future__ import annotations
@@ -27,9 +27,17 @@ import traceback
 
 import numpy as np
 
-from estimator_core.controller import CONTROLLER_MODES, FLAG_NONFINITE, FLAG_SATURATED
+from estimator_core.motion.trajectories import STOP_MAX_S, STOP_MIN_S, HoldTrajectory
 from estimator_core.params import HOME_POSE, ParameterError
-from estimator_core.trajectories import HoldTrajectory
+from estimator_core.tunables import (
+    BOX_GAINS,
+    CONTROLLER_MODES,
+    FLAG_FAULT,
+    FLAG_NONFINITE,
+    FLAG_SATURATED,
+    TUNABLES,
+    check,
+)
 from server.protocol import (
     QUERIES,
     STOP_DURATION_S,
@@ -69,7 +77,6 @@ from server.telemetry import (
 )
 
 BATCH = 40  # samples per batch
-FLAG_FAULT = 8  # = rig_emulator.closedloop.FLAG_FAULT (to be defined once)
 FAULT_BITS = FLAG_NONFINITE | FLAG_FAULT | FLAG_SATURATED  # clamped commands latch a fault
 
 
@@ -77,14 +84,13 @@ class CommandError(ValueError):
     """A command that cannot be applied in the loop's current state."""
 
 
-_HIGHPASS_GAINS = {"velocity_error_hz", "acceleration_hz", "gauge_hz"}
-ESTIMATOR_BOUNDS: dict[str, tuple[float, float, str]] = {
-    "sigma_m": (1e-3, 1e3, "m/s^2"),
-    "q_position": (1e-16, 1.0, "(kg^1/2 m)^2/s"),
-    "q_velocity": (1e-12, 1e2, "(kg^1/2 m/s)^2/s"),
-    "q_offset": (1e-14, 1.0, "(1/m)^2/s"),
-    "sigma_kappa": (1e-6, 1e-1, "1/m"),
-}
+def _in_block(block: str) -> frozenset[str]:
+    """The tunables that live in the parameter dataclass ``block`` (estimator_core.tunables)."""
+    return frozenset(name for name, t in TUNABLES.items() if t.block == block)
+
+
+_HIGHPASS_GAINS = _in_block("HighPassParameters")
+_ACTUATOR_SETTINGS = _in_block("ActuatorFilterParameters")
 
 
 class LoopCore:
@@ -98,7 +104,7 @@ class LoopCore:
     def __init__(self, config=None, seed: int = 0, ee_start: tuple[float, float] = HOME_POSE,
                  writer: RingWriter | None = None, batch: int = BATCH,
                  controller_mode: str | None = None):
-        from rig_emulator.closedloop import ClosedLoop, ClosedLoopConfig  # numba lives here
+        from rig_emulator.loop.closedloop import ClosedLoop, ClosedLoopConfig  # numba lives here
 
         config = ClosedLoopConfig() if config is None else config
         self.config = config
@@ -306,6 +312,7 @@ class LoopCore:
     def count_rejected(self) -> None:
         """A message the pacer could not even hand over (not a Request, or undecodable)."""
         self.commands_rejected += 1
+
     def _gains(self) -> Gains:
         p = self.loop.params
         hp = p.highpass
@@ -324,14 +331,12 @@ class LoopCore:
         allow_unstable, changes = cmd.allow_unstable, cmd.changes()
         if allow_unstable is not None and not isinstance(allow_unstable, bool):
             raise ValueError(f"allow_unstable must be true or false, got {allow_unstable!r}")
-        for name, v in changes.items():
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
-                raise ValueError(f"{name} must be a finite number, got {v!r}")
         cur = self.loop.params
-        hp_changes = {k: float(v) for k, v in changes.items() if k in _HIGHPASS_GAINS}
-        top = {k: float(v) for k, v in changes.items() if k not in _HIGHPASS_GAINS}
+        # each value is checked once, by the parameter dataclasses (estimator_core.tunables)
+        hp_changes = {k: v for k, v in changes.items() if k in _HIGHPASS_GAINS}
+        top = {k: v for k, v in changes.items() if k not in _HIGHPASS_GAINS}
         if allow_unstable is None:
-            allow_unstable = cur.allow_unstable and not ({"P", "D"} & set(changes))
+            allow_unstable = cur.allow_unstable and not (set(BOX_GAINS) & set(changes))
         params = dataclasses.replace(cur, highpass=dataclasses.replace(cur.highpass,
                                                                        **hp_changes),
                                      allow_unstable=allow_unstable, explore=False, **top)
@@ -404,8 +409,6 @@ class LoopCore:
         duration = STOP_DURATION_S if cmd.duration is None else cmd.duration
         if not isinstance(duration, (int, float)) or isinstance(duration, bool):
             raise TypeError(f"duration must be a number of seconds, got {duration!r}")
-        from rig_emulator.closedloop import STOP_MAX_S, STOP_MIN_S
-
         if not (math.isfinite(duration) and STOP_MIN_S <= duration <= STOP_MAX_S):
             raise ValueError(f"stop duration must be in [{STOP_MIN_S:g}, {STOP_MAX_S:g}] s, "
                              f"got {duration!r}")
@@ -437,17 +440,11 @@ class LoopCore:
             else p.dae.q_velocity, q_offset=p.dae.q_offset, sigma_kappa=p.dae.sigma_kappa)
 
     def _set_estimator(self, cmd: SetEstimator) -> EstimatorTuning:
-        changes = cmd.changes()
-        for name, v in changes.items():
-            lo, hi, unit = ESTIMATOR_BOUNDS[name]
-            if (not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v)
-                    or not lo <= v <= hi):
-                raise ValueError(f"{name} must be a number in [{lo:g}, {hi:g}] {unit}, got "
-                                 f"{v!r}")
+        changes = {name: check(name, v) for name, v in cmd.changes().items()}  # all first
         est = self.loop.estimator
         p = est.params
-        act = {k: float(v) for k, v in changes.items() if k == "sigma_m"}
-        dae = {k: float(v) for k, v in changes.items() if k != "sigma_m"}
+        act = {k: v for k, v in changes.items() if k in _ACTUATOR_SETTINGS}
+        dae = {k: v for k, v in changes.items() if k not in _ACTUATOR_SETTINGS}
         params = dataclasses.replace(p, actuator=dataclasses.replace(p.actuator, **act),
                                      dae=dataclasses.replace(p.dae, **dae))
         est.retune(params)
