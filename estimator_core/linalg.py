@@ -275,16 +275,6 @@ def matvec_into(A, x, out):
 
 
 @njit
-def matvec_t_into(A, x, out):
-    """out = A^T x: A (k, n), x (k,), out (n,)."""
-    for j in range(A.shape[1]):
-        acc = 0.0
-        for i in range(A.shape[0]):
-            acc += A[i, j] * x[i]
-        out[j] = acc
-
-
-@njit
 def affine_into(x0, A, z, out):
     """out = x0 + A z, summed from x0[i] on: x0 (n,), A (n, k), z (k,), out (n,); ``out`` may
     be x0."""
@@ -293,13 +283,6 @@ def affine_into(x0, A, z, out):
         for j in range(A.shape[1]):
             acc += A[i, j] * z[j]
         out[i] = acc
-
-
-@njit
-def axpy_into(s, x, y):
-    """y += s x (1-D)."""
-    for i in range(x.shape[0]):
-        y[i] += s * x[i]
 
 
 @njit

@@ -236,9 +236,11 @@ def test_a_new_gauge_corner_reaches_the_loop_kernel():
     built = loop_with(1.5)
     retuned = loop_with(0.0)
     retuned.set_parameters(built.params)
-    np.testing.assert_array_equal(retuned.work.gauge_hp, built.work.gauge_hp)
+    np.testing.assert_array_equal(retuned.controller_kernel_params.hp_gauge,
+                                  built.controller_kernel_params.hp_gauge)
     _, est_a, ctl_a, _, _ = built.advance(400)
     _, est_b, ctl_b, _, _ = retuned.advance(400)
     np.testing.assert_array_equal(est_a.ee, est_b.ee)
     np.testing.assert_array_equal(ctl_a.corr, ctl_b.corr)
-    assert not np.array_equal(built.work.gauge_hp, loop_with(0.0).work.gauge_hp)
+    assert not np.array_equal(built.controller_kernel_params.hp_gauge,
+                              loop_with(0.0).controller_kernel_params.hp_gauge)

@@ -74,9 +74,6 @@ def test_products_equal_numpy(n, k, p, seed):
     v = np.full(n, np.nan)
     linalg.matvec_into(A, x, v)
     np.testing.assert_allclose(v, A @ x, rtol=1e-12, atol=1e-12)
-    v = np.full(k, np.nan)
-    linalg.matvec_t_into(A, z, v)
-    np.testing.assert_allclose(v, A.T @ z, rtol=1e-12, atol=1e-12)
     v = np.full(n, np.nan)
     linalg.affine_into(z, A, x, v)
     np.testing.assert_allclose(v, z + A @ x, rtol=1e-12, atol=1e-12)
@@ -84,9 +81,6 @@ def test_products_equal_numpy(n, k, p, seed):
     linalg.affine_into(z, A, x, z)  # in place on the start vector
     np.testing.assert_allclose(z, z0 + A @ x, rtol=1e-12, atol=1e-12)
     assert linalg.inner(x, 2.0 * x) == pytest.approx(2.0 * float(x @ x), rel=1e-12)
-    y = z.copy()
-    linalg.axpy_into(-0.5, z0, y)
-    np.testing.assert_allclose(y, z - 0.5 * z0, rtol=1e-12, atol=1e-12)
 
 
 @settings(max_examples=60, deadline=None)

@@ -161,6 +161,8 @@ class ControllerKernelParams(NamedTuple):
     table_s: np.ndarray  # (n, 2) drive positions of the D_r table
     table_D: np.ndarray  # (n, 2, 2) D_r at those positions
     switches: np.ndarray  # (5,) int64: enabled, paper, damping, compensation, table
+    hp_gauge: np.ndarray  # (3,) high-pass of the gauge readings, which the closed loop
+    #                       applies ahead of the estimator (Fig. 6), not this kernel
 
 
 class ControllerState(NamedTuple):
@@ -202,19 +204,15 @@ def kernel_params(params: ControllerParameters, rig: RigParameters, compensator:
     values = np.array([params.P, params.D, params.K, 2.0 * math.pi * params.return_frequency_hz,
                        rig.a_max, rig.v_max, rig.stroke, params.cond_max, T, rig.x_10,
                        rig.x_20, rig.l_J, rig.l_2, rig.L])
-    hv, ha = _highpass_pair(params, T)
+    hg, hv, ha = (np.ascontiguousarray(h, dtype=float)
+                  for h in params.highpass.coefficients(T))
     if table is None:
         ts, tD = np.zeros((1, 2)), np.zeros((1, 2, 2))
     else:
         ts, tD = (np.ascontiguousarray(a, dtype=float) for a in table)
     return ControllerKernelParams(values, np.ascontiguousarray(
         compensator_coefficients(compensator, T), dtype=float), hv, ha, ts, tD,
-        np.ascontiguousarray(switches, dtype=np.int64))
-
-
-def _highpass_pair(params: ControllerParameters, T: float) -> tuple[np.ndarray, np.ndarray]:
-    _, hv, ha = params.highpass.coefficients(T)
-    return np.ascontiguousarray(hv, dtype=float), np.ascontiguousarray(ha, dtype=float)
+        np.ascontiguousarray(switches, dtype=np.int64), hg)
 
 
 @njit

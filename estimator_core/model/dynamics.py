@@ -18,15 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from estimator_core._jit import njit
-from estimator_core.linalg import householder_qr_into, solve_linear
-
-
-@njit
-def _dot(a, b):
-    s = 0.0
-    for i in range(a.shape[0]):
-        s += a[i] * b[i]
-    return s
+from estimator_core.linalg import householder_qr_into, inner, solve_linear
 
 
 @njit
@@ -394,11 +386,11 @@ def mechanical_energy(q, qd, s, sd, c):
     """Kinetic plus elastic energy of the mechanism (sled masses excluded)."""
     M = mass_matrix(q, c)
     B = input_matrix(q, c)
-    T = 0.5 * _dot(qd, _matvec(M, qd))
+    T = 0.5 * inner(qd, _matvec(M, qd))
     Bs = _matvec(B, sd)
-    T -= _dot(qd, Bs)
+    T -= inner(qd, Bs)
     T += 0.5 * (c.m_long * sd[0] * sd[0] + c.m_short * sd[1] * sd[1])
-    V = 0.5 * _dot(q[2:], _matvec(c.K_ee, q[2:]))
+    V = 0.5 * inner(q[2:], _matvec(c.K_ee, q[2:]))
     return T + V
 
 

@@ -58,8 +58,8 @@ from rig_emulator.plant.sensors import SensorParameters
 
 
 class LoopWork(NamedTuple):
-    """Scratch of the closed-loop kernel, and the high-pass of the gauge readings the
-    estimator gets (its coefficients and state)."""
+    """Scratch of the closed-loop kernel, and the state of the high-pass of the gauge
+    readings the estimator gets (its coefficients are the controller's ``kp.hp_gauge``)."""
 
     M: np.ndarray  # (f, f)
     B: np.ndarray  # (f, 2)
@@ -68,7 +68,6 @@ class LoopWork(NamedTuple):
     gamma: np.ndarray  # (2,) input influence on the first elastic coordinate
     cmd: np.ndarray  # (3, 2) command of the sample
     kappa: np.ndarray  # (n_gauges,) gauge readings after the gauge high-pass
-    gauge_hp: np.ndarray  # (3,) coefficients of the gauge high-pass
     gauge_state: np.ndarray  # (n_gauges, 1)
 
 
@@ -135,7 +134,7 @@ def closed_loop_batch_into(emu, emu_p, est, est_p, cs, kp, lw, ref, normals, uni
             bad += 1
         kap = lw.kappa
         for g in range(kap.shape[0]):
-            kap[g] = first_order_step(lw.gauge_hp, lw.gauge_state[g], emu_out.kappa_meas[k, g])
+            kap[g] = first_order_step(kp.hp_gauge, lw.gauge_state[g], emu_out.kappa_meas[k, g])
         estimator_sample_into(k, est, est_p, emu_out.s_meas[k], kap, est_out)
         first_mode_input_influence(xe[:f], J, uw.Qf[:, :2], uw.Rc, uw.rw.Ainv, est_p.c, lw.M,
                                    lw.B, lw.W, lw.G, lw.gamma)
@@ -263,10 +262,9 @@ class ClosedLoop:
                                  mode_switches(self.mode, self.enabled, self.params))
         f, m = self.estimator.f, self.estimator.f - 2
         ng = self.estimator.c.C_kappa.shape[0]
-        gauge_coef = np.ascontiguousarray(self.params.highpass.coefficients(self.rig.T).gauge)
         self._lw = LoopWork(np.zeros((f, f)), np.zeros((f, 2)), np.zeros((f, 2)),
                             np.zeros((m, 2)), np.zeros(2), np.zeros((3, 2)), np.zeros(ng),
-                            gauge_coef, np.zeros((ng, 1)))
+                            np.zeros((ng, 1)))
         self._ff = None
         self._ref = None
         self._k_ff = 0
@@ -294,8 +292,6 @@ class ClosedLoop:
                 self._kp = kp
                 break
             old[...] = new
-        # the gauge high-pass runs in the loop kernel, before the estimator: its corner too
-        self._lw.gauge_hp[:] = params.highpass.coefficients(self.rig.T).gauge
         self.params, self.compensator = params, comp
 
     def shaper_for(self, trajectory: Trajectory, kind: str | None = None) -> Shaper:
