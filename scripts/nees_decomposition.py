@@ -16,12 +16,12 @@ import argparse
 
 import numpy as np
 
-from server.studies.evaluation import estimate_run
+from server.studies.evaluation import estimate_run, nees_series
 from server.studies.nonlinearity import CASES, case_run, estimator_parameters
 
 
 def nees_mean(e: np.ndarray, cov: np.ndarray) -> float:
-    return float(np.mean(np.einsum("ni,ni->n", e, np.linalg.solve(cov, e[:, :, None])[:, :, 0])))
+    return float(np.mean(nees_series(e, cov)))
 
 
 def main() -> None:

@@ -104,25 +104,39 @@ def _input_matrix_second_order(q, G, B):
 
 
 @njit
-def _constraints_second_order(q, G, r):
-    """The joint's shortening u(l_J) along e_1 in c."""
-    uJ = _shortening(G, q)
-    r[0] += uJ * np.cos(q[0])
-    r[1] += uJ * np.sin(q[0])
+def _axial_shift_into(q, G, r):
+    """The shortening u(l) = -1/2 q_e^T G(l) q_e along e_1 added to a point's position r (2,):
+    the joint's (G = G_so[0]) in c, the tip's (G = G_so[1]) in the end-effector position."""
+    u = _shortening(G, q)
+    r[0] += u * np.cos(q[0])
+    r[1] += u * np.sin(q[0])
 
 
 @njit
-def _constraint_jacobian_second_order(q, G, C):
-    """d/dq of the joint's shortening term in C."""
+def _axial_shift_rate_into(q, qd, G, v):
+    """d/dt of :func:`_axial_shift_into`'s term added to v (2,): in c-dot = C q' + c_s s' (the
+    joint) and in the end-effector velocity (the tip)."""
     sa = np.sin(q[0])
     ca = np.cos(q[0])
-    uJ = _shortening(G, q)
-    C[0, 0] -= uJ * sa
-    C[1, 0] += uJ * ca
+    u = _shortening(G, q)
+    ud = _shortening_rate(G, q, qd)
+    v[0] += -u * sa * qd[0] + ca * ud
+    v[1] += u * ca * qd[0] + sa * ud
+
+
+@njit
+def _axial_shift_jacobian_into(q, G, J):
+    """d/dq of :func:`_axial_shift_into`'s term added to J (2, f): in C (the joint) and in the
+    end-effector's d p / d q (the tip)."""
+    sa = np.sin(q[0])
+    ca = np.cos(q[0])
+    u = _shortening(G, q)
+    J[0, 0] -= u * sa
+    J[1, 0] += u * ca
     for i in range(G.shape[0]):
         gq = _g_row(G, q, i)
-        C[0, 2 + i] -= ca * gq
-        C[1, 2 + i] -= sa * gq
+        J[0, 2 + i] -= ca * gq
+        J[1, 2 + i] -= sa * gq
 
 
 @njit
@@ -139,52 +153,18 @@ def _constraint_velocity_terms_second_order(q, qd, G, g):
 
 
 @njit
-def _constraint_velocity_residual_second_order(q, qd, G, r):
-    """The shortening's terms of c-dot = C q' + c_s s'."""
-    sa = np.sin(q[0])
-    ca = np.cos(q[0])
-    uJ = _shortening(G, q)
-    ud = _shortening_rate(G, q, qd)
-    r[0] += -uJ * sa * qd[0] + ca * ud
-    r[1] += uJ * ca * qd[0] + sa * ud
-
-
-@njit
-def _ee_position_second_order(q, G, p):
-    """The tip's shortening u(L) along e_1."""
-    uL = _shortening(G, q)
-    p[0] += uL * np.cos(q[0])
-    p[1] += uL * np.sin(q[0])
-
-
-@njit
-def _ee_velocity_second_order(q, qd, G, v):
-    """d/dt of the tip's shortening term."""
-    sa = np.sin(q[0])
-    ca = np.cos(q[0])
-    uL = _shortening(G, q)
-    ud = _shortening_rate(G, q, qd)
-    v[0] += -qd[0] * uL * sa + ud * ca
-    v[1] += qd[0] * uL * ca + ud * sa
-
-
-@njit
-def _ee_position_jacobian_second_order(q, qd, G, Gq, Gvq):
-    """The tip's shortening terms in d p / d q and d v / d q."""
+def _ee_velocity_jacobian_second_order(q, qd, G, Gvq):
+    """The tip's shortening terms in d v / d q (d p / d q: :func:`_axial_shift_jacobian_into`)."""
     sa = np.sin(q[0])
     ca = np.cos(q[0])
     ad = qd[0]
     uL = _shortening(G, q)
     ud = _shortening_rate(G, q, qd)
-    Gq[0, 0] -= uL * sa
-    Gq[1, 0] += uL * ca
     Gvq[0, 0] += -ad * uL * ca - ud * sa
     Gvq[1, 0] += -ad * uL * sa + ud * ca
     for i in range(G.shape[0]):
         gq = _g_row(G, q, i)
         gqd = _g_row(G, qd, i)
-        Gq[0, 2 + i] -= ca * gq
-        Gq[1, 2 + i] -= sa * gq
         Gvq[0, 2 + i] += ad * sa * gq - ca * gqd
         Gvq[1, 2 + i] += -ad * ca * gq - sa * gqd
 
@@ -311,7 +291,7 @@ def constraints_into(q, s, c, r):
     r[0] = (c.x_10 + s[0] + c.l_J * ca - wJ * sa) - (c.x_20 + s[1] + c.l_2 * np.cos(q[1]))
     r[1] = (c.l_J * sa + wJ * ca) - c.l_2 * np.sin(q[1])
     if c.second_order is not None:
-        _constraints_second_order(q, c.G_so[0], r)
+        _axial_shift_into(q, c.G_so[0], r)
 
 
 @njit
@@ -337,7 +317,7 @@ def constraint_jacobian_into(q, c, C):
         C[0, 2 + i] = -sa * phi_J[i]
         C[1, 2 + i] = ca * phi_J[i]
     if c.second_order is not None:
-        _constraint_jacobian_second_order(q, c.G_so[0], C)
+        _axial_shift_jacobian_into(q, c.G_so[0], C)
 
 
 @njit
@@ -396,7 +376,7 @@ def constraint_velocity_residual_into(q, qd, sd, c, r):
             + sd[0] - sd[1])
     r[1] = (c.l_J * ca - wJ * sa) * qd[0] - c.l_2 * np.cos(q[1]) * qd[1] + ca * wJd
     if c.second_order is not None:
-        _constraint_velocity_residual_second_order(q, qd, c.G_so[0], r)
+        _axial_shift_rate_into(q, qd, c.G_so[0], r)
 
 
 @njit
@@ -416,7 +396,7 @@ def ee_position_into(q, s, c, p):
     p[0] = c.x_10 + s[0] + c.L * ca - wL * sa
     p[1] = c.L * sa + wL * ca
     if c.second_order is not None:
-        _ee_position_second_order(q, c.G_so[1], p)
+        _axial_shift_into(q, c.G_so[1], p)
 
 
 @njit
@@ -437,7 +417,7 @@ def ee_velocity_into(q, qd, s, sd, c, v):
     v[0] = sd[0] + ad * (-c.L * sa - wL * ca) - wLd * sa
     v[1] = ad * (c.L * ca - wL * sa) + wLd * ca
     if c.second_order is not None:
-        _ee_velocity_second_order(q, qd, c.G_so[1], v)
+        _axial_shift_rate_into(q, qd, c.G_so[1], v)
 
 
 @njit
@@ -474,7 +454,8 @@ def ee_position_jacobian_into(q, qd, c, Gq, Gvq):
         Gvq[0, 2 + i] = -ad * ca * phi_L[i]
         Gvq[1, 2 + i] = -ad * sa * phi_L[i]
     if c.second_order is not None:
-        _ee_position_jacobian_second_order(q, qd, c.G_so[1], Gq, Gvq)
+        _axial_shift_jacobian_into(q, c.G_so[1], Gq)
+        _ee_velocity_jacobian_second_order(q, qd, c.G_so[1], Gvq)
 
 
 @njit

@@ -28,6 +28,12 @@ NEES_WINDOW = (1.0, 2.5)  # s, the NEES average of the acceptance figures
 MIDDLE_GAUGE = 1
 
 
+def nees_series(e: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Normalised estimation error squared e_k^T P_k^{-1} e_k per sample of the errors e (N, n)
+    with their covariances cov (N, n, n)."""
+    return np.einsum("ni,ni->n", e, np.linalg.solve(cov, e[:, :, None])[:, :, 0])
+
+
 @dataclass(frozen=True, eq=False)
 class EstimatedRun:
     run: OpenLoopRun
@@ -81,7 +87,7 @@ class EstimatedRun:
         sel = (t >= NEES_WINDOW[0]) & (t <= NEES_WINDOW[1])
         e = (est.ee - truth)[sel]
         cov = est.ee_cov[sel][:, :2, :2]
-        nees = np.einsum("ni,ni->n", e, np.linalg.solve(cov, e[:, :, None])[:, :, 0])
+        nees = nees_series(e, cov)
         out["nees_mean"] = float(np.mean(nees)) if nees.size else None  # window not in the run
         out["nees_dim"] = 2
         nis = est.nis[np.isfinite(est.nis)]

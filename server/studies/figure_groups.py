@@ -661,14 +661,17 @@ def gain_key(P: float, D: float) -> str:
     return f"P{P:g}_D{D:g}"
 
 
-def stability_result(mode: str, **kwargs) -> dict:
+def stability_result(mode: str, emulator=None, **kwargs) -> dict:
     """``rig_emulator.loop.closedloop.stability_map`` of the default line for ``mode``'s documented
-    defaults, as ``flexrig stability-map`` runs it (``kwargs`` go to stability_map)."""
+    defaults, as ``flexrig stability-map`` runs it, on ``emulator`` (an ``EmulatorConfig``; None:
+    the default, linear truth); ``kwargs`` go to stability_map."""
     from estimator_core.control.controller import ControllerParameters
     from estimator_core.motion.trajectories import default_line
     from rig_emulator.loop.closedloop import ClosedLoopConfig, stability_map
 
     cfg = ClosedLoopConfig(controller=ControllerParameters.for_mode(mode), mode=mode)
+    if emulator is not None:
+        cfg = ClosedLoopConfig(emulator=emulator, controller=cfg.controller, mode=mode)
     kwargs.setdefault("hold", STABILITY_HOLD_S)
     return stability_map(default_line(), cfg, seed=0, **kwargs)
 
@@ -723,30 +726,45 @@ def rest_key(P: float, D: float, K: float) -> str:
     return f"P{P:g}_D{D:g}_K{K:g}"
 
 
+def record_at_rest(out: Recorder, mode: str, seeds, emulator=None, prefix: str = "",
+                   where: str = "") -> float:
+    """The at-rest check of ``mode`` at every point of its gain box
+    (``rig_emulator.loop.closedloop.gain_box_points``), ``seeds`` each, on ``emulator`` (None:
+    the linear truth): figures ``{prefix}{mode}.{point}.seed{n}.*`` and the worst error, whose
+    label ends in ``where``. Returns the worst maximum error [mm]."""
+    from rig_emulator.loop.closedloop import ClosedLoopConfig, gain_box_points, rest_check
+
+    worst = 0.0
+    for params in gain_box_points(mode):
+        cfg = ClosedLoopConfig(controller=params, mode=mode)
+        if emulator is not None:
+            cfg = ClosedLoopConfig(emulator=emulator, controller=params, mode=mode)
+        key = rest_key(params.P, params.D, params.K)
+        command = (f"rig_emulator.loop.closedloop.rest_check(mode={mode!r}, P={params.P:g}, "
+                   f"D={params.D:g}, K={params.K:g}, duration_s={AT_REST_S:g})")
+        if emulator is not None:
+            command += f" on EmulatorConfig(truth={emulator.truth!r})"
+        for seed in seeds:
+            r = rest_check(cfg, seed, AT_REST_S)
+            pre = f"{prefix}{mode}.{key}.seed{seed}"
+            out.add(f"{pre}.max_error_mm", r.max_error_mm, "mm", rel(0.15, 0.02), command, seed)
+            out.add(f"{pre}.stable", bool(r.stable), "", EXACT, command, seed)
+            worst = max(worst, r.max_error_mm)
+    out.add(f"{prefix}{mode}.worst_max_error_mm", worst, "mm", rel(0.15, 0.02),
+            f"{mode}: every box point{where}", None)
+    return worst
+
+
 def _group_at_rest(out: Recorder) -> None:
     """Issue 10, section 1: each mode on, at rest at home, at the validated box's corners, edge
     midpoints and centre (``rig_emulator.loop.closedloop.gain_box_points``: (P, D) for `paper` and
     `paper+damping`, plus K at its bounds for `paper+damping`; K for `damping`), seeds 0-4,
     60 s each; the tip must stay within 0.5 mm (``RestCheck.stable``)."""
-    from rig_emulator.loop.closedloop import ClosedLoopConfig, gain_box_points, rest_check
+    from rig_emulator.loop.closedloop import gain_box_points
 
     for mode in AT_REST_MODES:
         t0 = time.perf_counter()
-        worst = 0.0
-        for params in gain_box_points(mode):
-            cfg = ClosedLoopConfig(controller=params, mode=mode)
-            key = rest_key(params.P, params.D, params.K)
-            command = (f"rig_emulator.loop.closedloop.rest_check(mode={mode!r}, P={params.P:g}, "
-                       f"D={params.D:g}, K={params.K:g}, duration_s={AT_REST_S:g})")
-            for seed in AT_REST_SEEDS:
-                r = rest_check(cfg, seed, AT_REST_S)
-                pre = f"{mode}.{key}.seed{seed}"
-                out.add(f"{pre}.max_error_mm", r.max_error_mm, "mm", rel(0.15, 0.02), command,
-                        seed)
-                out.add(f"{pre}.stable", bool(r.stable), "", EXACT, command, seed)
-                worst = max(worst, r.max_error_mm)
-        out.add(f"{mode}.worst_max_error_mm", worst, "mm", rel(0.15, 0.02),
-                f"{mode}: every box point and seed", None)
+        worst = record_at_rest(out, mode, AT_REST_SEEDS, where=" and seed")
         out.note(f"{mode}: {len(gain_box_points(mode))} box points x {len(AT_REST_SEEDS)} "
                  f"seeds, worst {worst:.3f} mm, {time.perf_counter() - t0:.0f} s")
 
@@ -762,23 +780,13 @@ def _group_exact_stability(out: Recorder) -> None:
     as ``flexrig stability-map --truth exact`` runs them. One seed where the linear truth's
     groups take five: on the exact truth a sample costs ~4x, and the seeds vary only the sensor
     noise."""
-    from estimator_core.control.controller import ControllerParameters
-    from estimator_core.motion.trajectories import default_line
-    from rig_emulator.loop.closedloop import (
-        ClosedLoopConfig,
-        gain_box_points,
-        rest_check,
-        stability_map,
-    )
+    from rig_emulator.loop.closedloop import gain_box_points
     from rig_emulator.plant.emulator import EmulatorConfig
 
     emulator = EmulatorConfig(truth="exact")
     for mode in STABILITY_MODES:
         t0 = time.perf_counter()
-        cfg = ClosedLoopConfig(emulator=emulator,
-                               controller=ControllerParameters.for_mode(mode), mode=mode)
-        r = stability_map(default_line(), cfg, seed=0, hold=STABILITY_HOLD_S,
-                          rest_seeds=EXACT_REST_SEEDS)
+        r = stability_result(mode, emulator=emulator, rest_seeds=EXACT_REST_SEEDS)
         for row in r["grid"]:
             record_stability_row(out, mode, row, gain_key(row["P"], row["D"]), truth="exact")
         record_stability_row(out, mode, r["without_compensation"], "without_compensation",
@@ -791,22 +799,8 @@ def _group_exact_stability(out: Recorder) -> None:
                  f"{time.perf_counter() - t0:.0f} s")
     for mode in AT_REST_MODES:
         t0 = time.perf_counter()
-        worst = 0.0
-        for params in gain_box_points(mode):
-            cfg = ClosedLoopConfig(emulator=emulator, controller=params, mode=mode)
-            key = rest_key(params.P, params.D, params.K)
-            command = (f"rig_emulator.loop.closedloop.rest_check(mode={mode!r}, P={params.P:g}, "
-                       f"D={params.D:g}, K={params.K:g}, duration_s={AT_REST_S:g}) on "
-                       f"EmulatorConfig(truth='exact')")
-            for seed in EXACT_REST_SEEDS:
-                rc = rest_check(cfg, seed, AT_REST_S)
-                pre = f"at_rest.{mode}.{key}.seed{seed}"
-                out.add(f"{pre}.max_error_mm", rc.max_error_mm, "mm", rel(0.15, 0.02), command,
-                        seed)
-                out.add(f"{pre}.stable", bool(rc.stable), "", EXACT, command, seed)
-                worst = max(worst, rc.max_error_mm)
-        out.add(f"at_rest.{mode}.worst_max_error_mm", worst, "mm", rel(0.15, 0.02),
-                f"{mode}: every box point, seed 0, exact truth", None)
+        worst = record_at_rest(out, mode, EXACT_REST_SEEDS, emulator, prefix="at_rest.",
+                               where=", seed 0, exact truth")
         out.note(f"at rest, {mode}: {len(gain_box_points(mode))} box points on the exact truth, "
                  f"worst {worst:.3f} mm, {time.perf_counter() - t0:.0f} s")
 

@@ -100,7 +100,7 @@ def case_metrics(run: OpenLoopRun, seed: int, params: EstimatorParameters,
     """The estimator's figures on the case's truth read with seed ``seed``'s sensors, and
     ``nees_trajectory_mean``: NEES (dim 2) averaged from the motion's start to the run's end
     (the case's own window; ``nees_mean`` keeps the default line's 1.0-2.5 s)."""
-    from server.studies.evaluation import estimate_run
+    from server.studies.evaluation import estimate_run, nees_series
 
     measured = run if seed == 0 else remeasure(run, np.random.default_rng(seed))
     er = estimate_run(measured, params, baselines)
@@ -109,7 +109,7 @@ def case_metrics(run: OpenLoopRun, seed: int, params: EstimatorParameters,
     sel = t >= run.trajectory.motion_start - 1e-12
     e = (er.est.ee - run.ee_true[1:])[sel]
     cov = er.est.ee_cov[sel][:, :2, :2]
-    nees = np.einsum("ni,ni->n", e, np.linalg.solve(cov, e[:, :, None])[:, :, 0])
+    nees = nees_series(e, cov)
     out["nees_trajectory_mean"] = float(np.mean(nees))
     return out
 
