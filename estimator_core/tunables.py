@@ -29,6 +29,7 @@ FLAG_SATURATED = 1  # the command was limited to the drive limits
 FLAG_SINGULAR = 2  # D_r (17) ill-conditioned: not inverted
 FLAG_NONFINITE = 4  # a non-finite input or correction: the return law held the sample
 FLAG_FAULT = 8  # the closed loop replaced a non-finite command by the feedforward
+FLAG_ESTIMATOR_FAULT = 16  # the estimator's fault is latched: the controller is switched off
 
 PAPER_GAINS = (5.0, 20.0)  # P s^-2, D s^-1 of the paper's experiment (Fig. 7)
 

@@ -123,10 +123,15 @@ def make_actuator_work():
 
 
 @njit
-def singer_ukf_step(x, P, y, m, w):
+def singer_ukf_step(x, P, y, m, w, gate, run, jump_n):
     """One UKF step (predict with (14), update with (15)) of one drive, in place.
 
-    x (3,), P (3, 3); y the encoder reading (NaN: no update). Returns (updated, repairs).
+    x (3,), P (3, 3); y the encoder reading (NaN: no update). A reading with |innovation| >
+    gate sqrt(S) is rejected (gate 0: no gate); ``run`` rejections came before it in a row,
+    and the ``jump_n``-th in a row is taken instead, with the innovation squared added to the
+    position variance (and (nu / (jump_n T))^2 to the velocity's): the drive filter re-acquires
+    after an encoder jump (see :mod:`estimator_core.estimation.fault_detection`). Returns
+    (updated, repairs, gated, jumped).
     The update is the one shared with the DAE UKF (:func:`kalman_update_into`); the 3 x 3
     products are written out with their sizes, which lets the compiler unroll them (the
     generic :mod:`~estimator_core.linalg` helpers cost a third of this step here).
@@ -172,23 +177,48 @@ def singer_ukf_step(x, P, y, m, w):
     y_arr = w_Y[0]
     accept = w_Y[1]
     y_arr[0] = y
-    accept[0] = 1.0 if np.isfinite(y) else 0.0
+    finite = np.isfinite(y)
+    gated = False
+    jumped = False
+    if finite and gate > 0.0:
+        nu = y - w_ym[0]
+        if nu * nu > gate * gate * w_Pyy[0, 0]:
+            gated = True
+            if run + 1 >= jump_n:  # re-acquire: the prior widened to take the new level
+                gated = False
+                jumped = True
+                d2 = nu * nu
+                vT = nu / (jump_n * m_F[0, 1])
+                P[0, 0] += d2
+                P[1, 1] += vT * vT
+                w_Pyy[0, 0] += d2
+                w.Pxy[0, 0] += d2
+    accept[0] = 1.0 if finite and not gated else 0.0
     used, _ = kalman_update_into(x, P, w_ym, y_arr, w_Pyy, w.Pxy, accept, w_Pyy, w.L, w.Pxy,
                                  y_arr)
-    return used > 0, repairs
+    return used > 0, repairs, gated, jumped
 
 
 @njit
-def actuator_filters_step(x, P, y, m, w):
-    """Both drives: x (2, 3), P (2, 3, 3), y (2,) encoder readings. Returns (skipped, repairs)."""
+def actuator_filters_step(x, P, y, m, w, gate, run0, run1, jump_n):
+    """Both drives: x (2, 3), P (2, 3, 3), y (2,) encoder readings; gate, jump_n and each
+    drive's rejections in a row (run0, run1) as in :func:`singer_ukf_step` (the runs are the
+    caller's to keep). Returns (skipped: readings missing, repairs, bits): bit d set where drive
+    d's reading was gated, bit 2 + d where drive d re-acquired."""
     skipped = 0
     repairs = 0
+    bits = 0
     for d in range(2):
-        ok, r = singer_ukf_step(x[d], P[d], y[d], m, w)
+        ok, r, g, j = singer_ukf_step(x[d], P[d], y[d], m, w, gate, run0 if d == 0 else run1,
+                                      jump_n)
+        if g:
+            bits |= 1 << d
+        if j:
+            bits |= 1 << (2 + d)
         repairs += r
-        if not ok:
+        if not ok and not g:  # missing (a gated reading is counted by the caller)
             skipped += 1
-    return skipped, repairs
+    return skipped, repairs, bits
 
 
 class ActuatorFilters:
@@ -214,7 +244,8 @@ class ActuatorFilters:
     def step(self, s_meas: np.ndarray) -> np.ndarray:
         """Filter one encoder sample (2,); returns the estimates (2, 3)."""
         y = np.asarray(s_meas, dtype=float).reshape(2)
-        skipped, repairs = actuator_filters_step(self.x, self.P, y, self.model, self._work)
+        skipped, repairs, _ = actuator_filters_step(self.x, self.P, y, self.model, self._work,
+                                                    0.0, 0.0, 0.0, 1)
         self.skipped += skipped
         self.repairs += repairs
         return self.x.copy()

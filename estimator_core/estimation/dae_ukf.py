@@ -69,6 +69,7 @@ from estimator_core.model.dynamics import (
     force_vector_into,
     input_matrix_into,
     mass_matrix_into,
+    rigid_angles_into,
     tangent_basis_into,
 )
 from estimator_core.model.modes import MAX_MODES, MODE_FAMILIES
@@ -105,8 +106,12 @@ class DaeUkfParameters:
     # error, added to its covariance; None: 0 for `linear` kinematics, SIGMA_EE_SECOND_ORDER
     # for `second-order` (docs/geometric-nonlinearity.md)
     gate: float = 5.0  # per-gauge |innovation| / sqrt(S_gg) above which a reading is rejected
-    P0_position: float = 1e-5  # initial std of xi
-    P0_velocity: float = 1e-4  # initial std of xi'
+    P0_position: float = 5e-3 / 1.5253686  # initial std of xi_1: 5 mm of first-mode tip
+    # deflection (phi_1(L) = 1.525 per unit xi of the pinned mode), so the filter takes a
+    # start off by a few mm (a 5 mm start is ~19 sigma_kappa at the middle gauge: with a
+    # smaller P0 the gate rejects it for good); mode i gets sqrt(K_11 / K_ii) of it (equal
+    # strain energy per mode, see initial_covariance)
+    P0_velocity: float = 5e-3 / 1.5253686 * 15.64  # initial std of xi': omega_1 P0_position
     P0_offset: float = 2e-3 / math.sqrt(3.0)  # initial std of b: uniform in +-2e-3
     sigma_alpha: float = 1.0  # Merwe scaled sigma points (lambda = 0 with kappa = 0)
     sigma_beta: float = 2.0
@@ -197,9 +202,17 @@ class DaeUkfParameters:
         nb = len(self.used_gauges)
         return np.eye(nb) * (self.sigma_kappa**2 + self.sigma_unmodelled**2)
 
-    def initial_covariance(self) -> np.ndarray:
+    def initial_covariance(self, stiffness: np.ndarray | None = None) -> np.ndarray:
+        """P0 of [xi, xi', b]. ``stiffness``: the modal stiffnesses K_ii of the mass-normalised
+        modes; mode i's position std is then P0_position sqrt(K_11 / K_ii) (the same strain
+        energy in every mode; the velocity std P0_velocity is the same kinetic energy). None:
+        P0_position for every mode."""
         m, nb = self.n_modes, len(self.used_gauges)
-        return np.diag(np.concatenate([np.full(m, self.P0_position**2),
+        scale = np.ones(m)
+        if stiffness is not None:
+            k = np.asarray(stiffness, dtype=float).reshape(m)
+            scale = np.sqrt(k[0] / k)
+        return np.diag(np.concatenate([(self.P0_position * scale) ** 2,
                                        np.full(m, self.P0_velocity**2),
                                        np.full(nb, self.P0_offset**2)]))
 
@@ -222,9 +235,13 @@ class UkfTuning(NamedTuple):
     T: float
     static_correction: bool
     ee_model_var: float  # sigma_ee_model^2 [m^2], added to the end-effector position covariance
+    P0: np.ndarray  # (N, N) initial covariance (start and re-initialisation)
 
 
-def make_tuning(p: DaeUkfParameters, C_kappa: np.ndarray) -> UkfTuning:
+def make_tuning(p: DaeUkfParameters, C_kappa: np.ndarray,
+                stiffness: np.ndarray | None = None) -> UkfTuning:
+    """The kernel's arrays of ``p`` for the model's gauge rows C_kappa and modal stiffnesses
+    (see :meth:`DaeUkfParameters.initial_covariance`)."""
     idx = np.array(p.used_gauges, dtype=np.int64)
     if np.any(idx >= C_kappa.shape[0]):
         raise ParameterError(f"gauge indices {p.used_gauges} exceed the {C_kappa.shape[0]} "
@@ -235,7 +252,8 @@ def make_tuning(p: DaeUkfParameters, C_kappa: np.ndarray) -> UkfTuning:
                      np.ascontiguousarray(C_kappa[idx]), idx, float(p.gate),
                      EULER if p.used_integrator == "euler" else RK4, int(p.newton_iterations),
                      float(p.newton_tolerance), float(p.covariance_floor), float(p.T),
-                     p.used_static_correction, float(p.used_sigma_ee_model**2))
+                     p.used_static_correction, float(p.used_sigma_ee_model**2),
+                     np.ascontiguousarray(p.initial_covariance(stiffness)))
 
 
 class RhsWork(NamedTuple):
@@ -724,6 +742,50 @@ def dae_ukf_step(x, P, b, J_prev, sdd_prev, s_k, sd_k, y, c, t, w):
                                                t.newton_iterations, t.newton_tolerance,
                                                w.r2)  # (12)-(13)
     return rp, rv, it, ok, nis, n_acc, n_gated, n_missing, repairs
+
+
+@njit
+def dae_initialise(x, P, b, J, sdd_prev, s, sd, sdd, c, t, w, keep_offsets):
+    """Start the DAE UKF in place at the drive state s, s', s'' (2,) each: the rigid angles at
+    s, q_e = 0, closed onto (12)-(13) with the velocities of s'; P's elastic block the initial
+    covariance t.P0 (the offsets b and their variances kept when ``keep_offsets``, else b = 0
+    with P0's); J the tangent basis there, the left-out modes' correction cleared. Used at the
+    start (at rest) and to re-initialise in motion from the actuator filters' estimates.
+    Returns False (state unchanged) where the drives admit no assembly."""
+    f = J.shape[0]
+    m = f - 2
+    q = x[:f]
+    qd = x[f:]
+    a = w.r2
+    if not rigid_angles_into(s, c, a):
+        return False
+    q[0] = a[0]
+    q[1] = a[1]
+    for i in range(2, f):
+        q[i] = 0.0
+    for i in range(f):
+        qd[i] = 0.0
+    tangent_basis_into(q, c, w.Ct, w.Qf, w.Rc, w.vf)
+    close_constraints_inplace(q, qd, s, sd, w.Qf[:, :2], w.Rc, c, 20, 1e-13, w.r2)
+    tangent_basis_into(q, c, w.Ct, w.Qf, w.Rc, w.vf)
+    for i in range(f):
+        for j in range(m):
+            J[i, j] = w.Qf[i, 2 + j]
+    N = P.shape[0]
+    m2 = N - b.shape[0]
+    for i in range(N):
+        for j in range(N):
+            if i < m2 or j < m2 or not keep_offsets:
+                P[i, j] = t.P0[i, j]
+    if not keep_offsets:
+        for i in range(b.shape[0]):
+            b[i] = 0.0
+    for d in range(2):
+        sdd_prev[d] = sdd[d]
+    for g in range(w.rw.d.shape[0]):
+        w.rw.d[g] = 0.0
+    w.rw.d_tip[0] = 0.0
+    return True
 
 
 @njit

@@ -553,6 +553,26 @@ def accelerations_prescribed(q, qd, sdd, c):
 
 
 @njit
+def rigid_angles_into(s, c, q):
+    """The rigid model's link angles at drive positions s (2,) into q[0], q[1] (the joint where
+    the circles of radius l_J around sled 1 and l_2 around sled 2 meet above the rails, as
+    :func:`estimator_core.model.kinematics.rigid_angles`, without its checks). Returns False
+    where the circles do not meet (q unchanged)."""
+    p1x = c.x_10 + s[0]
+    d = c.x_20 + s[1] - p1x
+    if not d != 0.0:
+        return False
+    a = (d * d + c.l_J * c.l_J - c.l_2 * c.l_2) / (2.0 * d)
+    jy2 = c.l_J * c.l_J - a * a
+    if not jy2 > 0.0:
+        return False
+    jy = np.sqrt(jy2)
+    q[0] = np.arctan2(jy, a)
+    q[1] = np.arctan2(jy, a - d)
+    return True
+
+
+@njit
 def tangent_basis(q, c):
     """QR of C^T, eq. (4): returns Q_c (f x 2), J_c (f x f-2), R_c (2 x 2)."""
     f = q.shape[0]

@@ -29,6 +29,7 @@ from estimator_core.control.controller import (
     KP_ALIM,
     KP_STROKE,
     KP_VLIM,
+    SW_ENABLED,
     ControllerParameters,
     controller_step,
     kernel_params,
@@ -40,13 +41,21 @@ from estimator_core.estimation.estimator import (
     Estimator,
     EstimatorBatch,
     EstimatorParameters,
+    estimator_monitor_into,
     estimator_sample_into,
     first_mode_input_influence,
 )
+from estimator_core.estimation.fault_detection import M_LATCH
 from estimator_core.model.kinematics import feedthrough_table
 from estimator_core.motion.shaping import SHAPER_KINDS, Shaper, model_shaper, shaped
 from estimator_core.motion.trajectories import StoppingTrajectory, Trajectory, feedforward
-from estimator_core.tunables import FLAG_FAULT, FLAG_NONFINITE, FLAG_SATURATED, FLAG_SINGULAR
+from estimator_core.tunables import (
+    FLAG_ESTIMATOR_FAULT,
+    FLAG_FAULT,
+    FLAG_NONFINITE,
+    FLAG_SATURATED,
+    FLAG_SINGULAR,
+)
 from rig_emulator.loop.openloop import OpenLoopRun, feedforward_commands, held_commands
 from rig_emulator.plant.emulator import (
     EmulatorBatch,
@@ -69,6 +78,8 @@ class LoopWork(NamedTuple):
     cmd: np.ndarray  # (3, 2) command of the sample
     kappa: np.ndarray  # (n_gauges,) gauge readings after the gauge high-pass
     gauge_state: np.ndarray  # (n_gauges, 1)
+    s_meas: np.ndarray  # (2,) encoder readings after the fault detectors
+    kappa_checked: np.ndarray  # (n_gauges,) gauge readings after the fault detectors
 
 
 class LoopReference(NamedTuple):
@@ -86,7 +97,8 @@ class ControlBatch(NamedTuple):
 
     cmd: np.ndarray  # (N, 3, 2) command applied in sample k (s, s', s'')
     corr: np.ndarray  # (N, 3, 2) correction computed after sample k (for command k+1)
-    flags: np.ndarray  # (N,) int64 status bits (saturated 1, singular 2, non-finite 4, fault 8)
+    flags: np.ndarray  # (N,) int64 status bits (saturated 1, singular 2, non-finite 4, fault 8,
+    #                    estimator fault latched 16)
     xi_dot: np.ndarray  # (N,) estimated first elastic velocity the damping acts on
 
 
@@ -133,10 +145,21 @@ def closed_loop_batch_into(emu, emu_p, emu_x, est, est_p, cs, kp, lw, ref, norma
                 ctl_out.cmd[k, r, i] = cmd[r, i]
         if not emulate_sample_into(emu, emu_p, emu_x, cmd, normals[k], uniforms[k], k, emu_out):
             bad += 1
+        # the raw readings through the fault detectors (stuck gauges, frozen encoders), then
+        # the gauge high-pass
+        estimator_monitor_into(est, est_p, emu_out.s_meas[k], emu_out.kappa_meas[k], cmd,
+                               lw.s_meas, lw.kappa_checked)
         kap = lw.kappa
         for g in range(kap.shape[0]):
-            kap[g] = first_order_step(kp.hp_gauge, lw.gauge_state[g], emu_out.kappa_meas[k, g])
-        estimator_sample_into(k, est, est_p, emu_out.s_meas[k], kap, est_out)
+            y = lw.kappa_checked[g]
+            # a missing (NaN) reading passes as missing and leaves the high-pass's state alone
+            # (fed through, it made the state NaN: that gauge was lost for the rest of the run)
+            kap[g] = first_order_step(kp.hp_gauge, lw.gauge_state[g], y) if np.isfinite(y) \
+                else y
+        estimator_sample_into(k, est, est_p, lw.s_meas, kap, cmd, est_out)
+        if est.monitor[M_LATCH] > 0.0:  # an estimator fault: the controller off, bumpless
+            kp.switches[SW_ENABLED] = 0
+            fault |= FLAG_ESTIMATOR_FAULT
         first_mode_input_influence(xe[:f], J, uw.Qf[:, :2], uw.Rc, uw.rw.Ainv, est_p.c, lw.M,
                                    lw.B, lw.W, lw.G, lw.gamma)
         xi_dot = xe[f + 2] - ref.xi_ref[k]
@@ -160,11 +183,23 @@ class ClosedLoopConfig:
     controller: ControllerParameters = field(default_factory=ControllerParameters)
     mode: str = "off"
     shaper: str = "none"
+    # a wrong start (m): the truth released at t = 0 from a static tip deflection of
+    # start_error[0] along e_2 while the estimator starts at rest undeformed, its drive states
+    # start_error[1] off the truth (both drives)
+    start_error: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
         mode_switches(self.mode, True, self.controller)  # validates the mode
         if self.shaper not in SHAPER_KINDS:
             raise ValueError(f"shaper must be one of {SHAPER_KINDS}, got {self.shaper!r}")
+        err = tuple(self.start_error)
+        tip, drive = START_ERROR_LIMITS
+        if not (len(err) == 2 and all(isinstance(v, (int, float)) and np.isfinite(v)
+                                      for v in err)
+                and abs(err[0]) <= tip and abs(err[1]) <= drive):
+            raise ValueError(f"start_error must be (tip, drive) in m with |tip| <= {tip:g} m "
+                             f"and |drive| <= {drive:g} m, got {self.start_error!r}")
+        object.__setattr__(self, "start_error", (float(err[0]), float(err[1])))
 
 
 @dataclass(frozen=True, eq=False)
@@ -188,6 +223,18 @@ class TrajectoryPlan:
     @property
     def n_samples(self) -> int:
         return int(self.ff.t.size - 1)
+
+
+START_ERROR_LIMITS = (0.05, 0.01)  # m: |tip deflection|, |drive offset| of a wrong start
+
+
+def static_tip_deflection(basis, tip: float) -> np.ndarray:
+    """The elastic coordinates q_e of the static deflection under a force at the tip across
+    the link (e_2) with the drives locked, scaled to a tip deflection ``tip`` [m]:
+    K_ee^{-1} phi(L), scaled (the truth's modes; the joint does not move for pinned modes)."""
+    c = basis.constants
+    qe = np.linalg.solve(c.K_ee, c.phi_L)
+    return qe * (tip / float(c.phi_L @ qe))
 
 
 def _simulate_model(config: ClosedLoopConfig, basis, ee_start, cmds: np.ndarray):
@@ -250,8 +297,15 @@ class ClosedLoop:
         self.rig = config.emulator.rig
         self.emulator = RigEmulator(config.emulator, rng, ee_start=ee_start)
         self.estimator = Estimator(self.rig, config.estimator)
+        tip, drive = config.start_error
+        if tip != 0.0:  # released from a static deflection
+            emu = self.emulator
+            t0 = emu.truth()
+            q = t0.q.copy()
+            q[2:] = static_tip_deflection(emu.basis, tip)
+            emu.reset_state(q, np.zeros_like(q), t0.s, t0.sd)
         self.initial_measurement = self.emulator.measure()
-        self.estimator.reset(self.initial_measurement.s)
+        self.estimator.reset(self.initial_measurement.s + drive)
         self.compensator = (config.controller.compensator
                             or model_compensator(self.estimator.basis))
         self.params = config.controller
@@ -265,7 +319,7 @@ class ClosedLoop:
         ng = self.estimator.c.C_kappa.shape[0]
         self._lw = LoopWork(np.zeros((f, f)), np.zeros((f, 2)), np.zeros((f, 2)),
                             np.zeros((m, 2)), np.zeros(2), np.zeros((3, 2)), np.zeros(ng),
-                            np.zeros((ng, 1)))
+                            np.zeros((ng, 1)), np.zeros(2), np.zeros(ng))
         self._ff = None
         self._ref = None
         self._k_ff = 0
@@ -274,9 +328,12 @@ class ClosedLoop:
 
     # -- commands ------------------------------------------------------------------------
     def set_controller(self, enabled: bool, mode: str | None = None) -> None:
-        """Switch on/off (bumpless) and optionally change the mode; validated first."""
+        """Switch on/off (bumpless) and optionally change the mode; validated first. Switching
+        on acknowledges a latched estimator fault."""
         mode = self.mode if mode is None else mode
         sw = mode_switches(mode, enabled, self.params)
+        if enabled:
+            self.estimator.clear_fault_latch()
         self._kp.switches[:] = sw
         self.mode, self.enabled = mode, bool(enabled) and mode != "off"
 
@@ -413,9 +470,31 @@ class ClosedLoop:
                                      est.kernel_params, self.state, self._kp, self._lw, ref,
                                      normals, uniforms, emu_out, est_out, ctl_out)
         emu.commit_batch(n)
+        if self.estimator.fault_latched:  # the kernel switched the controller off
+            self.enabled = False
         self.newton_nonconverged += int(bad)
         self._k_ff += n
         return emu_out, est_out, ctl_out, p_des, v_des
+
+
+CONVERGED_M = 0.5e-3  # end-effector estimate error under which the estimate has converged
+
+
+def convergence_time(t: np.ndarray, est_err: np.ndarray, bound: float = CONVERGED_M,
+                     until: float | None = None):
+    """The first time [s] after which the end-effector estimate error stays under ``bound``
+    up to ``until`` (the motion's start: the estimator's convergence from its start, not its
+    accuracy in motion; None or <= t[0]: the whole run). 0 if it always is, None if it is not
+    under the bound at the window's end."""
+    if until is not None and until > t[0]:
+        keep = t < until
+        t, est_err = t[keep], est_err[keep]
+    above = np.nonzero(~(est_err < bound))[0]
+    if above.size == 0:
+        return 0.0
+    if above[-1] == t.size - 1:
+        return None
+    return float(t[above[-1] + 1] - t[0])
 
 
 SETTLE_HOLD_S = 60.0  # hold appended for the settling time
@@ -491,6 +570,8 @@ class ClosedLoopRun:
             "fault_samples": int(np.count_nonzero(self.flags & (FLAG_FAULT | FLAG_NONFINITE))),
             "diverged": bool(diverged),
             "ee_est_error_rms_mm": 1e3 * float(np.sqrt(np.mean(est_err[in_traj] ** 2))),
+            "convergence_time_s": convergence_time(
+                self.t, est_err, until=float(self.trajectory.motion_start)),
             "constraint_residual_max": float(np.max(self.residual)),
             "estimator_residual_max": float(np.max(self.estimator_residual)),
             "newton_nonconverged": int(self.newton_nonconverged),

@@ -15,6 +15,7 @@ import numpy as np
 
 from estimator_core.motion.trajectories import Feedforward, Trajectory, feedforward
 from rig_emulator.plant.emulator import EmulatorConfig, RigEmulator
+from rig_emulator.plant.faults import fault_schedule, make_fault_state
 from rig_emulator.plant.sensors import (
     SensorNoise,
     SensorParameters,
@@ -162,8 +163,10 @@ def remeasure(run: OpenLoopRun, rng: np.random.Generator) -> OpenLoopRun:
     n = run.t.size
     normals, uniforms = noise.take(n)  # the reading at rest, then one per sample
     s_meas, k_meas = np.empty((n, 2)), np.empty((n, ng))
+    T = run.config.rig.T
+    faults = make_fault_state(fault_schedule(run.config.faults, T, ng), ng)
     sensor_batch_into(np.ascontiguousarray(run.s), np.ascontiguousarray(run.kappa_true), state,
-                      normals, uniforms, sp.as_array(run.config.rig.T), s_meas, k_meas)
+                      faults, normals, uniforms, sp.as_array(T), s_meas, k_meas)
     return replace(run, s_meas=s_meas, kappa_meas=k_meas)
 
 

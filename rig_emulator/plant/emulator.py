@@ -58,6 +58,14 @@ from rig_emulator.plant.exact import (
     state_from_modal,
     straight_state,
 )
+from rig_emulator.plant.faults import (
+    GAUGE_KINDS,
+    FaultSpec,
+    FaultState,
+    drive_command_into,
+    fault_schedule,
+    make_fault_state,
+)
 from rig_emulator.plant.kernels import (
     DRIVE_COULOMB,
     DRIVE_MASS,
@@ -124,8 +132,20 @@ class EmulatorConfig:
     exact_elements: int = EXACT_ELEMENTS  # ANCF elements of the exact truth's long link
     exact_rho_inf: float = 0.9  # generalised-alpha spectral radius at infinite frequency
     exact_substeps: int = 1  # generalised-alpha steps per sample
+    faults: tuple[FaultSpec, ...] = ()  # injected faults (rig_emulator.plant.faults)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "faults", tuple(self.faults))
+        for spec in self.faults:
+            if not isinstance(spec, FaultSpec):
+                raise ParameterError(f"faults must be FaultSpec objects, got "
+                                     f"{type(spec).__name__}")
+            if spec.kind in GAUGE_KINDS and spec.target_index >= len(self.rig.gauge_positions):
+                raise ParameterError(f"the rig has {len(self.rig.gauge_positions)} gauges; "
+                                     f"got a fault on {spec.target!r}")
+            if spec.kind == "drive-clamp" and abs(spec.param) > self.rig.stroke:
+                raise ParameterError(f"a drive-clamp position must lie within the stroke "
+                                     f"|s| <= {self.rig.stroke:g} m; got {spec.param:g}")
         if self.truth not in TRUTH_MODELS:
             raise ParameterError(f"truth must be one of {TRUTH_MODELS}, got {self.truth!r}")
         if self.family not in MODE_FAMILIES:
@@ -223,6 +243,7 @@ class EmulatorState(NamedTuple):
     x: np.ndarray  # (2f + 5,) [q, q', s, s', W] (see rig_emulator.plant.kernels)
     sensors: SensorState
     work: Workspace  # integration scratch; s'' and F_mech at the last sample's start
+    faults: FaultState  # the injected faults and the sample clock they run on
 
 
 class ExactTruth(NamedTuple):
@@ -274,6 +295,11 @@ def emulate_sample_into(state, params, exact, cmd, normals_k, uniforms_k, k, out
     w = state.work
     n = c.phi_J.shape[0]
     f = n + 2
+    fs = state.faults
+    fs.clock[0] += 1  # the sample this call produces
+    if fs.schedule.shape[0] > 0:
+        drive_command_into(fs, fs.clock[0], x[2 * f:2 * f + 2], cmd)
+        cmd = fs.cmd
     if exact is not None:
         return _exact_sample_into(state, params, exact, cmd, normals_k, uniforms_k, k, out, f)
     rp, rv, _, ok = rk4_step(x, cmd, params.h, params.n_sub, params.drive_mode, params.drive, c,
@@ -295,8 +321,8 @@ def emulate_sample_into(state, params, exact, cmd, normals_k, uniforms_k, k, out
     curvature_into(q, c, out.kappa[k])
     out.work[k] = x[2 * f + 4]
     out.residual[k] = max(rp, rv)
-    sensor_sample_into(s, out.kappa[k], state.sensors, normals_k, uniforms_k, params.sensor_p,
-                       out.s_meas[k], out.kappa_meas[k])
+    sensor_sample_into(s, out.kappa[k], state.sensors, fs, normals_k, uniforms_k,
+                       params.sensor_p, out.s_meas[k], out.kappa_meas[k])
     return ok
 
 
@@ -324,8 +350,8 @@ def _exact_sample_into(state, params, exact, cmd, normals_k, uniforms_k, k, out,
     x[2 * f + 4] = st.scal[1]
     out.work[k] = st.scal[1]
     out.residual[k] = max(rp, rv)
-    sensor_sample_into(out.s[k], out.kappa[k], state.sensors, normals_k, uniforms_k,
-                       params.sensor_p, out.s_meas[k], out.kappa_meas[k])
+    sensor_sample_into(out.s[k], out.kappa[k], state.sensors, state.faults, normals_k,
+                       uniforms_k, params.sensor_p, out.s_meas[k], out.kappa_meas[k])
     return ok
 
 
@@ -396,7 +422,9 @@ class RigEmulator:
         ng = len(config.rig.gauge_positions)
         sensors = SensorState(self._noise.initial_offsets(ng, sp.offset_initial),
                               np.zeros(ng, dtype=np.int64), np.zeros(ng))
-        self._state = EmulatorState(np.zeros(2 * self.f + 5), sensors, make_workspace(self.f))
+        faults = make_fault_state(fault_schedule(config.faults, self.T, ng), ng)
+        self._state = EmulatorState(np.zeros(2 * self.f + 5), sensors, make_workspace(self.f),
+                                    faults)
         self.reset_at_rest(np.asarray(inverse_kinematics(config.rig, ee_start), dtype=float))
 
     # -- kernel interface ----------------------------------------------------------------
@@ -484,6 +512,7 @@ class RigEmulator:
         st.x[:] = np.concatenate([q, qd, s, sd, [0.0]])
         st.work.sdd0[:] = 0.0  # no sample yet: no drive acceleration and force to report
         st.work.F0[:] = 0.0
+        st.faults.clock[0] = 0
         self._k = 0
 
     @property
@@ -529,7 +558,8 @@ class RigEmulator:
         f, x = self.f, self._state.x
         normals, uniforms = self._noise.take(1)
         sm, km = sensor_sample(x[2 * f:2 * f + 2], self._true_curvature(), self._state.sensors,
-                               normals[0], uniforms[0], self._params.sensor_p)
+                               self._state.faults, normals[0], uniforms[0],
+                               self._params.sensor_p)
         return Measurement(self.t, sm, km)
 
     # -- stepping ------------------------------------------------------------------------

@@ -15,6 +15,7 @@ import numpy as np
 
 from estimator_core._jit import njit
 from estimator_core.params import ParameterError
+from rig_emulator.plant.faults import analog_fault, digital_faults_into, encoder_fault
 
 N_NORMAL = 8  # per sample: 2 encoder noise, 3 gauge noise, 3 offset increments
 N_UNIFORM = 12  # per sample: 3 outlier arrivals, 3 amplitudes, 3 signs, 3 durations
@@ -22,7 +23,8 @@ _BLOCK = 4096
 
 # indices into the sensor parameter vector of :meth:`SensorParameters.as_array`
 (SP_ENCODER_RESOLUTION, SP_ENCODER_SIGMA, SP_SIGMA_KAPPA, SP_OFFSET_STEP, SP_OUTLIER_PROBABILITY,
- SP_OUTLIER_MIN, SP_OUTLIER_MAX, SP_OUTLIER_MIN_SAMPLES, SP_OUTLIER_MAX_SAMPLES) = range(9)
+ SP_OUTLIER_MIN, SP_OUTLIER_MAX, SP_OUTLIER_MIN_SAMPLES, SP_OUTLIER_MAX_SAMPLES,
+ SP_GAUGE_RESOLUTION) = range(10)
 
 
 @dataclass(frozen=True)
@@ -39,6 +41,7 @@ class SensorParameters:
     outlier_max: float = 30.0
     outlier_min_samples: int = 1
     outlier_max_samples: int = 4
+    gauge_resolution: float = 1e-5  # 1/m, the gauge ADC's quantisation step (0.01 sigma_kappa)
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -56,9 +59,9 @@ class SensorParameters:
 
     @classmethod
     def clean(cls) -> SensorParameters:
-        """No noise, no quantisation, no offset, no outliers."""
+        """No noise, no quantisation, no offset, no outliers: exact readings."""
         return cls(encoder_resolution=0.0, encoder_sigma=0.0, sigma_kappa=0.0,
-                   offset_initial=0.0, offset_walk=0.0, outlier_rate=0.0)
+                   offset_initial=0.0, offset_walk=0.0, outlier_rate=0.0, gauge_resolution=0.0)
 
     @classmethod
     def profile(cls, name: str) -> SensorParameters:
@@ -71,7 +74,7 @@ class SensorParameters:
     def as_array(self, T: float) -> np.ndarray:
         """The kernel's parameter vector (indices ``SP_*``): per sample, the offset's random-walk
         step sigma and the probability of an outlier arrival."""
-        p = np.empty(9)
+        p = np.empty(10)
         p[SP_ENCODER_RESOLUTION] = self.encoder_resolution
         p[SP_ENCODER_SIGMA] = self.encoder_sigma
         p[SP_SIGMA_KAPPA] = self.sigma_kappa
@@ -81,6 +84,7 @@ class SensorParameters:
         p[SP_OUTLIER_MAX] = self.outlier_max
         p[SP_OUTLIER_MIN_SAMPLES] = float(self.outlier_min_samples)
         p[SP_OUTLIER_MAX_SAMPLES] = float(self.outlier_max_samples)
+        p[SP_GAUGE_RESOLUTION] = self.gauge_resolution
         return p
 
 
@@ -93,29 +97,32 @@ class SensorState(NamedTuple):
 
 
 @njit
-def sensor_sample(s, kappa, state, normals, uniforms, p):
+def sensor_sample(s, kappa, state, faults, normals, uniforms, p):
     """One sample of encoder and gauge readings; updates ``state`` (a :class:`SensorState`)
-    in place."""
+    and ``faults`` (a :class:`~rig_emulator.plant.faults.FaultState`) in place."""
     s_meas = np.empty(2)
     k_meas = np.empty(kappa.shape[0])
-    sensor_sample_into(s, kappa, state, normals, uniforms, p, s_meas, k_meas)
+    sensor_sample_into(s, kappa, state, faults, normals, uniforms, p, s_meas, k_meas)
     return s_meas, k_meas
 
 
 @njit
-def sensor_sample_into(s, kappa, state, normals, uniforms, p, s_meas, k_meas):
+def sensor_sample_into(s, kappa, state, faults, normals, uniforms, p, s_meas, k_meas):
     """:func:`sensor_sample` writing into s_meas (2,) and k_meas (n_gauges,): quantised noisy
-    encoders; gauges with a random-walk zero offset, white noise and outliers of random
-    amplitude, sign and duration (layout of ``normals`` and ``uniforms``: see N_NORMAL,
-    N_UNIFORM)."""
+    encoders; gauges with a random-walk zero offset, white noise, outliers of random
+    amplitude, sign and duration and the ADC's quantisation (layout of ``normals`` and
+    ``uniforms``: see N_NORMAL, N_UNIFORM); then the injected faults of sample
+    ``faults.clock[0]`` (:mod:`rig_emulator.plant.faults`)."""
     n_g = kappa.shape[0]
     offset = state.offset
     outlier_left = state.outlier_left
     outlier_value = state.outlier_value
     resolution = p[SP_ENCODER_RESOLUTION]
     sigma_kappa = p[SP_SIGMA_KAPPA]
+    gauge_resolution = p[SP_GAUGE_RESOLUTION]
+    j = faults.clock[0]
     for i in range(2):
-        v = s[i] + p[SP_ENCODER_SIGMA] * normals[i]
+        v = s[i] + p[SP_ENCODER_SIGMA] * normals[i] + encoder_fault(faults, j, i)
         if resolution > 0.0:
             v = np.round(v / resolution) * resolution
         s_meas[i] = v
@@ -133,7 +140,12 @@ def sensor_sample_into(s, kappa, state, normals, uniforms, p, s_meas, k_meas):
         if outlier_left[g] > 0:
             out = outlier_value[g]
             outlier_left[g] -= 1
-        k_meas[g] = kappa[g] + offset[g] + sigma_kappa * normals[2 + g] + out
+        v = (kappa[g] + offset[g] + sigma_kappa * normals[2 + g] + out
+             + analog_fault(faults, j, g))
+        if gauge_resolution > 0.0:
+            v = np.round(v / gauge_resolution) * gauge_resolution
+        k_meas[g] = v
+    digital_faults_into(faults, j, s_meas, k_meas)
 
 
 class SensorNoise:
@@ -170,8 +182,10 @@ class SensorNoise:
 
 
 @njit
-def sensor_batch_into(S, K, state, normals, uniforms, p, s_meas, k_meas):
+def sensor_batch_into(S, K, state, faults, normals, uniforms, p, s_meas, k_meas):
     """:func:`sensor_sample_into` for every row of the true drive positions S (N, 2) and
-    curvatures K (N, n_gauges)."""
+    curvatures K (N, n_gauges), the rows being samples faults.clock[0], +1, ..."""
     for k in range(S.shape[0]):
-        sensor_sample_into(S[k], K[k], state, normals[k], uniforms[k], p, s_meas[k], k_meas[k])
+        sensor_sample_into(S[k], K[k], state, faults, normals[k], uniforms[k], p, s_meas[k],
+                           k_meas[k])
+        faults.clock[0] += 1

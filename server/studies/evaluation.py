@@ -21,7 +21,7 @@ from estimator_core.model.dynamics import close_constraints, ee_position, tangen
 from estimator_core.model.kinematics import KinematicsError, forward_kinematics, rigid_angles
 from estimator_core.model.modes import modal_basis
 from estimator_core.motion.trajectories import Trajectory
-from rig_emulator.loop.openloop import OpenLoopRun, simulate_open_loop
+from rig_emulator.loop.openloop import OpenLoopRun, feedforward_commands, simulate_open_loop
 from rig_emulator.plant.emulator import EmulatorConfig
 
 NEES_WINDOW = (1.0, 2.5)  # s, the NEES average of the acceptance figures
@@ -160,7 +160,7 @@ def estimate_run(run: OpenLoopRun, params: EstimatorParameters,
     est.reset(run.s_meas[0])
     est_initial = (est.initial_ee.copy(), est.initial_ee_cov.copy())
     t0 = time.perf_counter()
-    batch = est.run(run.s_meas[1:], run.kappa_meas[1:])
+    batch = est.run(run.s_meas[1:], run.kappa_meas[1:], feedforward_commands(run.ff))
     wall = time.perf_counter() - t0
     return _evaluated(run, params, est, batch, wall, est.counters._asdict(), est_initial,
                       baselines)
@@ -175,7 +175,7 @@ def evaluate_closed_loop(run, params: EstimatorParameters,
     est = Estimator(ol.config.rig, params)
     est.reset(ol.s_meas[0])  # replayed on the same readings only to time it on its own
     t0 = time.perf_counter()
-    est.run(ol.s_meas[1:], ol.kappa_meas[1:])
+    est.run(ol.s_meas[1:], ol.kappa_meas[1:], run.cmd[:ol.s_meas.shape[0] - 1])
     wall = time.perf_counter() - t0
     return _evaluated(ol, params, est, run.estimates, wall, run.estimator_counters,
                       (run.initial_ee, run.initial_cov), baselines)
