@@ -146,6 +146,35 @@ def _gains(text: str) -> tuple[float, float]:
     return (P, D)
 
 
+def _fault(text: str):
+    from rig_emulator.plant.faults import parse_fault
+
+    try:
+        return parse_fault(text)
+    except ValueError as err:  # ParameterError: names the part that is wrong
+        raise argparse.ArgumentTypeError(f"{err} (in {text!r})") from None
+
+
+def _start_error(text: str) -> tuple[float, float]:
+    from rig_emulator.loop.closedloop import START_ERROR_LIMITS
+
+    tip, drive = (1e3 * v for v in START_ERROR_LIMITS)
+    parts = text.split(",")
+    try:
+        a, b = (float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected TIP_MM,DRIVE_MM (two numbers in mm separated by a comma), got {text!r}"
+        ) from None
+    if not (math.isfinite(a) and abs(a) <= tip):
+        raise argparse.ArgumentTypeError(f"TIP_MM must be a number with |TIP_MM| <= {tip:g} mm, "
+                                         f"got {parts[0]!r}")
+    if not (math.isfinite(b) and abs(b) <= drive):
+        raise argparse.ArgumentTypeError(f"DRIVE_MM must be a number with |DRIVE_MM| <= "
+                                         f"{drive:g} mm, got {parts[1]!r}")
+    return (a, b)
+
+
 def _waypoints(text: str) -> tuple[tuple[float, float], ...]:
     items = [p for p in text.split(";") if p.strip()]
     if len(items) < 2:
@@ -287,6 +316,15 @@ def build_parser() -> argparse.ArgumentParser:
                     "(default 1)")
     _add_value(g, "--record", metavar="FILE.csv", default=None,
                help="write one CSV row per sample (t, drives, end-effector, curvatures, ...)")
+    from rig_emulator.plant.faults import FAULT_KINDS
+
+    _add_value(g, "--fault", type=_fault, action="append", default=[],
+               metavar="KIND:TARGET:T0:DURATION[:PARAM]",
+               help=f"inject a fault (repeatable): KIND one of {', '.join(FAULT_KINDS)}; "
+                    "TARGET gauge1..gauge3 or drive1, drive2; T0 and DURATION in s (inf: to "
+                    "the end; encoder-glitch takes 0: one sample); PARAM the amplitude in "
+                    "sigma_kappa for gauge-offset and gauge-burst, in m for encoder-glitch, the "
+                    "position in m for drive-clamp (docs/faults.md)")
     g = p.add_argument_group("estimator", "actuator UKFs + DAE UKF on the rig's measurements")
     _add_value(g, "--estimator-modes", type=_n_modes, default=1, metavar="N",
                help=f"elastic modes of the estimator's model, 1..{MAX_MODES} (default 1, the "
@@ -299,6 +337,11 @@ def build_parser() -> argparse.ArgumentParser:
                help="the estimator model's kinematics: 'linear' (the paper's) or "
                     "'second-order' (the link's axial shortening in the end-effector output "
                     "and the joint constraint; docs/geometric-nonlinearity.md)")
+    _add_value(g, "--estimator-start-error", type=_start_error, default=(0.0, 0.0),
+               metavar="TIP_MM,DRIVE_MM",
+               help="a wrong start: the truth is released at t = 0 from a static tip "
+                    "deflection of TIP_MM along e_2 while the estimator starts at rest "
+                    "undeformed, its drive states DRIVE_MM off the truth (default 0,0)")
     _add_value(g, "--plot", metavar="OUT.png", default=None,
                help="draw the Fig. 4/5 analogues (curvature measured/estimated/true, "
                     "estimated vs true tracking error) to a PNG file; with "
@@ -638,12 +681,13 @@ def _emulator_config(args: argparse.Namespace):
     from rig_emulator.plant.sensors import SensorParameters
 
     n_modes = 6 if args.n_modes is None else args.n_modes
+    faults = tuple(getattr(args, "fault", None) or ())
     try:
         config = EmulatorConfig(n_modes=n_modes, family=args.family, drives=args.drives,
                                 truth=args.truth,
                                 sensors=SensorParameters.profile(args.sensors),
                                 ei_scale=args.truth_ei_scale,
-                                ee_mass_scale=args.truth_ee_mass_scale)
+                                ee_mass_scale=args.truth_ee_mass_scale, faults=faults)
     except ValueError as err:  # ParameterError
         _fail(args, f"invalid emulator configuration: {err}")
     echo = {"n_modes": n_modes, "family": args.family, "seed": args.seed,
@@ -651,6 +695,8 @@ def _emulator_config(args: argparse.Namespace):
             "truth_ei_scale": args.truth_ei_scale,
             "truth_ee_mass_scale": args.truth_ee_mass_scale,
             "record": args.record}
+    if hasattr(args, "fault"):
+        echo["faults"] = [f.as_dict() for f in faults]
     return config, echo
 
 
@@ -710,17 +756,26 @@ _CLOSED_LOOP_KEYS = ("tracking_rms_mm", "settling_time_s", "residual_mm", "corre
 
 
 def _closed_loop_result(trajectory, config, params, ctrl, mode, args):
+    from estimator_core.estimation.fault_detection import FF_LATCHED
     from rig_emulator.loop.closedloop import ClosedLoopConfig, simulate_closed_loop
     from server.studies.evaluation import evaluate_closed_loop
+    from server.studies.faults import detection_counts, fault_outcomes
 
+    tip_mm, drive_mm = args.estimator_start_error
     cfg = ClosedLoopConfig(emulator=config, estimator=params, controller=ctrl, mode=mode,
-                           shaper=args.shaper)
+                           shaper=args.shaper, start_error=(1e-3 * tip_mm, 1e-3 * drive_mm))
     run = simulate_closed_loop(trajectory, cfg, np.random.default_rng(args.seed),
                                extra_hold=args.settle_hold)
     estimated = evaluate_closed_loop(run, params)
     result = dict(estimated.metrics())
     loop = run.metrics()
     result.update({k: loop[k] for k in _CLOSED_LOOP_KEYS})
+    result["faults"] = fault_outcomes(run)
+    result["fault_detections"] = detection_counts(run.estimator_counters)
+    result["estimator_reinitialisations"] = result["fault_detections"]["divergence"]
+    result["estimator_fault_latched"] = bool(run.estimator_flags[-1] >> FF_LATCHED & 1)
+    result["convergence_time_s"] = loop["convergence_time_s"]
+    result["estimator_start_error_mm"] = [tip_mm, drive_mm]
     result["controller"] = mode
     result["shaper"] = args.shaper
     result["wall_s"] = loop["wall_s"]

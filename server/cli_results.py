@@ -59,6 +59,27 @@ class PointToPointEcho(TypedDict):
 TrajectoryEcho = LineEcho | CircleEcho | PointToPointEcho
 
 
+class FaultEcho(TypedDict):
+    """One injected fault (``--fault``; docs/faults.md). ``duration`` null: to the end of the
+    run (inf); ``param`` null for the kinds without one."""
+
+    kind: str
+    target: str
+    t0: float
+    duration: Number
+    param: Number
+
+
+class FaultOutcome(FaultEcho):
+    """What the estimator made of one injected fault (``server.studies.faults``)."""
+
+    sample: int
+    detected: bool
+    detection_delay_s: Number
+    peak_ee_est_error_mm: Number
+    recovery_s: Number
+
+
 class EmulatorEcho(TypedDict):
     n_modes: int
     family: str
@@ -69,6 +90,7 @@ class EmulatorEcho(TypedDict):
     truth_ei_scale: float
     truth_ee_mass_scale: float
     record: str | None
+    faults: NotRequired[list[FaultEcho]]
 
 
 class EstimatorEcho(TypedDict):
@@ -155,6 +177,12 @@ class RunMetrics(TypedDict):
     controller: str
     shaper: str
     simulated_s: Number
+    faults: list[FaultOutcome]
+    fault_detections: dict[str, int]  # per detector (estimator_core.estimation.fault_detection)
+    estimator_reinitialisations: int
+    estimator_fault_latched: bool  # at the run's end (the controller is off while latched)
+    convergence_time_s: Number  # the estimate's error under 0.5 mm for good before the motion
+    estimator_start_error_mm: list[float]  # --estimator-start-error TIP_MM, DRIVE_MM
 
 
 class RunEchoes(TypedDict):

@@ -80,7 +80,7 @@ def test_ukf_equals_filterpy_ukf_and_kf_after_1000_steps():
         ukf.update(np.array([y]))
         kf.predict()
         kf.update(np.array([[y]]))
-        singer_ukf_step(x, Pm, y, m, w)
+        singer_ukf_step(x, Pm, y, m, w, 0.0, 0.0, 1)  # no gate: the textbook filter
     for ref_x, ref_P in ((ukf.x, ukf.P), (kf.x[:, 0], kf.P)):
         sd = np.sqrt(np.diag(ref_P))
         assert np.all(np.abs(x - ref_x) <= 1e-9 * sd)

@@ -12,6 +12,7 @@ from estimator_core.motion.trajectories import default_line, feedforward
 from estimator_core.params import ParameterError, RigParameters
 from rig_emulator.loop.openloop import feedforward_commands, simulate_open_loop
 from rig_emulator.plant.emulator import EmulatorConfig, RigEmulator, rest_command
+from rig_emulator.plant.faults import make_fault_state
 from rig_emulator.plant.sensors import SensorNoise, SensorParameters, SensorState, sensor_sample
 from server.studies.figure_groups import free_vibration_fit
 
@@ -140,6 +141,7 @@ def test_sensor_statistics_follow_the_parameters():
     left = np.zeros(3, dtype=np.int64)
     val = np.zeros(3)
     state = SensorState(offset, left, val)
+    faults = make_fault_state(np.zeros((0, 5)), 3)
     n = 200_000  # 50 s
     normals, uniforms = noise.take(n)
     s = np.array([0.1234567891, -0.05])
@@ -147,7 +149,8 @@ def test_sensor_statistics_follow_the_parameters():
     K = np.empty((n, 3))
     OFF = np.empty((n, 3))
     for k in range(n):
-        S[k], K[k] = sensor_sample(s, np.zeros(3), state, normals[k], uniforms[k], arr)
+        S[k], K[k] = sensor_sample(s, np.zeros(3), state, faults, normals[k], uniforms[k],
+                                   arr)
         OFF[k] = offset
     # encoders: 1 um quantisation, ~1 um noise
     assert np.allclose(S / 1e-6, np.round(S / 1e-6), atol=1e-6)

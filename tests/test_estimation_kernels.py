@@ -376,7 +376,9 @@ def test_closure_lands_where_scipy_solves_the_constraints(key):
     assert ok and 1 <= it <= 20 and max(rp, rv) <= 1e-13
     sol = scipy.optimize.root(lambda eta: constraints(q0 + Qc @ eta, s, c), np.zeros(2),
                               tol=1e-15)
-    assert sol.success
+    # scipy's own root: its residual, not its status (scipy 1.17's hybr reports "not making
+    # good progress" at tol=1e-15 after it has reached ~1e-17 on one basis)
+    assert np.max(np.abs(sol.fun)) <= 1e-14, sol
     q_ref = q0 + Qc @ sol.x
     np.testing.assert_allclose(x[:f], q_ref, rtol=0, atol=1e-12)
     C = constraint_jacobian(q_ref, c)

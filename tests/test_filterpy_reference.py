@@ -10,6 +10,7 @@ import pytest
 
 from estimator_core.estimation.dae_ukf import DaeUkfParameters
 from estimator_core.estimation.estimator import Estimator, EstimatorParameters
+from estimator_core.estimation.fault_detection import FaultDetectionParameters
 from estimator_core.estimation.filterpy_reference import FilterpyEstimator
 
 SAMPLES = 2000  # of the default line's 10000 (the bench runs the whole line)
@@ -19,9 +20,15 @@ PARAMS = {
     "n_e=1": EstimatorParameters(),
     "n_e=2": EstimatorParameters(dae=DaeUkfParameters(n_modes=2)),
 }
+# the clamped builds restart mid-motion at rest (a wrong start on purpose): the compiled
+# estimator's fault detectors would answer it, the filterpy build has none, so the filters are
+# compared alone (the default-line comparisons above keep the detectors on: none fires there)
+_NO_DETECTORS = FaultDetectionParameters(enabled=False)
 CLAMPED = {
-    "clamped n_e=1": EstimatorParameters(dae=DaeUkfParameters(n_modes=1, family="clamped")),
-    "clamped n_e=3": EstimatorParameters(dae=DaeUkfParameters(n_modes=3, family="clamped")),
+    "clamped n_e=1": EstimatorParameters(dae=DaeUkfParameters(n_modes=1, family="clamped"),
+                                         faults=_NO_DETECTORS),
+    "clamped n_e=3": EstimatorParameters(dae=DaeUkfParameters(n_modes=3, family="clamped"),
+                                         faults=_NO_DETECTORS),
 }
 # (reset sample, samples) for the clamped builds: the first 400 samples at rest, and through
 # the motion -- n_e = 1 restarted at rest just before it (the whole line), n_e = 3 (filterpy

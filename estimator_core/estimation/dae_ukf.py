@@ -106,12 +106,15 @@ class DaeUkfParameters:
     # error, added to its covariance; None: 0 for `linear` kinematics, SIGMA_EE_SECOND_ORDER
     # for `second-order` (docs/geometric-nonlinearity.md)
     gate: float = 5.0  # per-gauge |innovation| / sqrt(S_gg) above which a reading is rejected
-    P0_position: float = 5e-3 / 1.5253686  # initial std of xi_1: 5 mm of first-mode tip
-    # deflection (phi_1(L) = 1.525 per unit xi of the pinned mode), so the filter takes a
-    # start off by a few mm (a 5 mm start is ~19 sigma_kappa at the middle gauge: with a
-    # smaller P0 the gate rejects it for good); mode i gets sqrt(K_11 / K_ii) of it (equal
-    # strain energy per mode, see initial_covariance)
-    P0_velocity: float = 5e-3 / 1.5253686 * 15.64  # initial std of xi': omega_1 P0_position
+    P0_position: float = 1e-5  # initial std of xi (the start: at rest, undeformed)
+    P0_velocity: float = 1e-4  # initial std of xi'
+    P0_reinit_tip: float = 5e-3  # m: after a re-initialisation (in motion, or after the
+    # divergence watch) the filter knows nothing of the link's deflection: the first mode's
+    # position std covers this tip deflection (a 5 mm deflection is ~19 sigma_kappa at the
+    # middle gauge; the start's P0 would gate it for good), its velocity std omega_1 times
+    # that, mode i sqrt(K_11 / K_ii) of mode 1's position std (the same strain energy); the
+    # controller is off while the filter re-converges (estimator_core.estimation.
+    # fault_detection)
     P0_offset: float = 2e-3 / math.sqrt(3.0)  # initial std of b: uniform in +-2e-3
     sigma_alpha: float = 1.0  # Merwe scaled sigma points (lambda = 0 with kappa = 0)
     sigma_beta: float = 2.0
@@ -143,8 +146,8 @@ class DaeUkfParameters:
             v = getattr(self, name)
             if not (name == "q_velocity" and v is None):  # None: the family's default
                 object.__setattr__(self, name, check(name, v, where="DaeUkfParameters."))
-        for name in ("gate", "P0_position", "P0_velocity", "P0_offset", "newton_tolerance", "T",
-                     "covariance_floor"):
+        for name in ("gate", "P0_position", "P0_velocity", "P0_offset", "P0_reinit_tip",
+                     "newton_tolerance", "T", "covariance_floor"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ParameterError(f"DaeUkfParameters.{name} must be finite and > 0, "
@@ -202,18 +205,26 @@ class DaeUkfParameters:
         nb = len(self.used_gauges)
         return np.eye(nb) * (self.sigma_kappa**2 + self.sigma_unmodelled**2)
 
-    def initial_covariance(self, stiffness: np.ndarray | None = None) -> np.ndarray:
-        """P0 of [xi, xi', b]. ``stiffness``: the modal stiffnesses K_ii of the mass-normalised
-        modes; mode i's position std is then P0_position sqrt(K_11 / K_ii) (the same strain
-        energy in every mode; the velocity std P0_velocity is the same kinetic energy). None:
-        P0_position for every mode."""
+    def initial_covariance(self) -> np.ndarray:
+        """P0 of [xi, xi', b] at the start."""
         m, nb = self.n_modes, len(self.used_gauges)
-        scale = np.ones(m)
-        if stiffness is not None:
-            k = np.asarray(stiffness, dtype=float).reshape(m)
-            scale = np.sqrt(k[0] / k)
-        return np.diag(np.concatenate([(self.P0_position * scale) ** 2,
+        return np.diag(np.concatenate([np.full(m, self.P0_position**2),
                                        np.full(m, self.P0_velocity**2),
+                                       np.full(nb, self.P0_offset**2)]))
+
+    def reinit_covariance(self, stiffness: np.ndarray, phi_tip: float) -> np.ndarray:
+        """P of [xi, xi', b] after a re-initialisation (see ``P0_reinit_tip``): ``stiffness``
+        the modal stiffnesses K_ii of the mass-normalised modes, ``phi_tip`` the first mode's
+        tip deflection per unit xi_1 (the offsets' block is the start's; a re-initialisation
+        keeps the offsets and their covariance)."""
+        m, nb = self.n_modes, len(self.used_gauges)
+        k = np.asarray(stiffness, dtype=float).reshape(m)
+        if not (np.all(k > 0) and abs(phi_tip) > 0):
+            raise ParameterError("reinit_covariance needs positive modal stiffnesses and a "
+                                 "nonzero first-mode tip deflection")
+        std1 = self.P0_reinit_tip / abs(phi_tip)
+        return np.diag(np.concatenate([(std1 * np.sqrt(k[0] / k)) ** 2,
+                                       np.full(m, (math.sqrt(k[0]) * std1) ** 2),
                                        np.full(nb, self.P0_offset**2)]))
 
 
@@ -235,13 +246,15 @@ class UkfTuning(NamedTuple):
     T: float
     static_correction: bool
     ee_model_var: float  # sigma_ee_model^2 [m^2], added to the end-effector position covariance
-    P0: np.ndarray  # (N, N) initial covariance (start and re-initialisation)
+    P0: np.ndarray  # (N, N) initial covariance (the start)
+    P0_reinit: np.ndarray  # (N, N) covariance after a re-initialisation
 
 
-def make_tuning(p: DaeUkfParameters, C_kappa: np.ndarray,
-                stiffness: np.ndarray | None = None) -> UkfTuning:
-    """The kernel's arrays of ``p`` for the model's gauge rows C_kappa and modal stiffnesses
-    (see :meth:`DaeUkfParameters.initial_covariance`)."""
+def make_tuning(p: DaeUkfParameters, C_kappa: np.ndarray, stiffness: np.ndarray | None = None,
+                phi_tip: float | None = None) -> UkfTuning:
+    """The kernel's arrays of ``p`` for the model's gauge rows C_kappa; ``stiffness`` (modal
+    stiffnesses) and ``phi_tip`` (first mode's tip deflection) set the re-initialisation
+    covariance (:meth:`DaeUkfParameters.reinit_covariance`; None: the start's)."""
     idx = np.array(p.used_gauges, dtype=np.int64)
     if np.any(idx >= C_kappa.shape[0]):
         raise ParameterError(f"gauge indices {p.used_gauges} exceed the {C_kappa.shape[0]} "
@@ -253,7 +266,9 @@ def make_tuning(p: DaeUkfParameters, C_kappa: np.ndarray,
                      EULER if p.used_integrator == "euler" else RK4, int(p.newton_iterations),
                      float(p.newton_tolerance), float(p.covariance_floor), float(p.T),
                      p.used_static_correction, float(p.used_sigma_ee_model**2),
-                     np.ascontiguousarray(p.initial_covariance(stiffness)))
+                     np.ascontiguousarray(p.initial_covariance()),
+                     np.ascontiguousarray(p.initial_covariance() if stiffness is None
+                                          else p.reinit_covariance(stiffness, phi_tip)))
 
 
 class RhsWork(NamedTuple):
@@ -745,13 +760,15 @@ def dae_ukf_step(x, P, b, J_prev, sdd_prev, s_k, sd_k, y, c, t, w):
 
 
 @njit
-def dae_initialise(x, P, b, J, sdd_prev, s, sd, sdd, c, t, w, keep_offsets):
+def dae_initialise(x, P, b, J, sdd_prev, s, sd, sdd, c, P0, w, keep_offsets, keep_elastic):
     """Start the DAE UKF in place at the drive state s, s', s'' (2,) each: the rigid angles at
-    s, q_e = 0, closed onto (12)-(13) with the velocities of s'; P's elastic block the initial
-    covariance t.P0 (the offsets b and their variances kept when ``keep_offsets``, else b = 0
-    with P0's); J the tangent basis there, the left-out modes' correction cleared. Used at the
-    start (at rest) and to re-initialise in motion from the actuator filters' estimates.
-    Returns False (state unchanged) where the drives admit no assembly."""
+    s, q_e = 0 (kept, with q_e', when ``keep_elastic`` and finite), closed onto (12)-(13) with
+    the velocities of s'; P's elastic block P0's (the
+    offsets b and their variances kept when ``keep_offsets``, else b = 0 with P0's); J the
+    tangent basis there, the left-out modes' correction cleared. Used at the start (at rest,
+    P0 = UkfTuning.P0) and to re-initialise in motion from the actuator filters' estimates
+    (UkfTuning.P0_reinit). Returns False (state unchanged) where the drives admit no
+    assembly."""
     f = J.shape[0]
     m = f - 2
     q = x[:f]
@@ -761,10 +778,15 @@ def dae_initialise(x, P, b, J, sdd_prev, s, sd, sdd, c, t, w, keep_offsets):
         return False
     q[0] = a[0]
     q[1] = a[1]
+    keep = keep_elastic
     for i in range(2, f):
-        q[i] = 0.0
+        if not (np.isfinite(q[i]) and np.isfinite(qd[i])):
+            keep = False
     for i in range(f):
-        qd[i] = 0.0
+        if i < 2 or not keep:
+            qd[i] = 0.0
+            if i >= 2:
+                q[i] = 0.0
     tangent_basis_into(q, c, w.Ct, w.Qf, w.Rc, w.vf)
     close_constraints_inplace(q, qd, s, sd, w.Qf[:, :2], w.Rc, c, 20, 1e-13, w.r2)
     tangent_basis_into(q, c, w.Ct, w.Qf, w.Rc, w.vf)
@@ -776,7 +798,7 @@ def dae_initialise(x, P, b, J, sdd_prev, s, sd, sdd, c, t, w, keep_offsets):
     for i in range(N):
         for j in range(N):
             if i < m2 or j < m2 or not keep_offsets:
-                P[i, j] = t.P0[i, j]
+                P[i, j] = P0[i, j]
     if not keep_offsets:
         for i in range(b.shape[0]):
             b[i] = 0.0

@@ -243,8 +243,8 @@ def estimator_step(state, params, s_meas, kappa_meas, cmd, ee_p, ee_v, ee_cov, k
     reason = health_after_step_into(mon, state.events, counts, COUNT_DETECTORS, ft, kappa_meas,
                                     t.gauge_index, w.ym, w.Pyy, w.acc, dae.P,
                                     dae.P.shape[0] - dae.b.shape[0], tip, finite, s_k, cmd)
-    if reason >= 0 and dae_initialise(x, dae.P, dae.b, J, sdd_prev, s_k, sd_k, xa[:, 2], c, t,
-                                      w, finite):
+    if reason >= 0 and dae_initialise(x, dae.P, dae.b, J, sdd_prev, s_k, sd_k, xa[:, 2], c,
+                                      t.P0_reinit, w, finite, reason == 0):
         after_reinitialise(mon, state.events, counts, COUNT_DETECTORS, reason)
     ee_estimate_into(x, dae.P, s_k, sd_k, Pa[:, :2, :2], c, J, w, ee_p, ee_v, ee_cov)
     ee_cov[0, 0] += params.tuning.ee_model_var  # the output's kinematic model error
@@ -380,7 +380,7 @@ class Estimator:
         self.f = p.n_modes + 2
         self.n_used = len(p.used_gauges)
         self._params = EstimatorParams(actuator_model(self.params.actuator), self.c,
-                                       make_tuning(p, self.c.C_kappa, self._stiffness()),
+                                       make_tuning(p, self.c.C_kappa, *self._modal()),
                                        self.params.faults.tuning())
         self._actuator_work = make_actuator_work()
         self._dae_work = make_work(self.f, self.n_used, self.c.C_kappa.shape[0])
@@ -389,8 +389,10 @@ class Estimator:
         self._events_read = 0
         self._state: EstimatorState | None = None
 
-    def _stiffness(self) -> np.ndarray:
-        return np.ascontiguousarray(np.diag(self.c.K_ee))
+    def _modal(self) -> tuple[np.ndarray, float]:
+        """The modal stiffnesses and the first mode's tip deflection (the re-initialisation
+        covariance, :meth:`DaeUkfParameters.reinit_covariance`)."""
+        return np.ascontiguousarray(np.diag(self.c.K_ee)), float(self.c.phi_L[0])
 
     # -- kernel interface ----------------------------------------------------------------
     @property
@@ -436,7 +438,7 @@ class Estimator:
                                      f"{getattr(new, name)!r}); build a new Estimator")
         if params.actuator.T != self.params.actuator.T or params.faults.T != old.T:
             raise ParameterError("retune cannot change the filters' sample time")
-        tuning = make_tuning(new, self.c.C_kappa, self._stiffness())
+        tuning = make_tuning(new, self.c.C_kappa, *self._modal())
         am = actuator_model(params.actuator)
         self.params = params
         self._params = self._params._replace(actuator=am, tuning=tuning,
@@ -467,7 +469,7 @@ class Estimator:
             self._monitor, self._events)
         dae = self._state.dae
         dae_initialise(x, P, dae.b, J, dae.sdd_prev, s0, np.zeros(2), np.zeros(2), self.c,
-                       self._params.tuning, w, False)
+                       self._params.tuning.P0, w, False, False)
         self._set_initial_estimate()
 
     def _set_initial_estimate(self) -> None:
@@ -483,17 +485,18 @@ class Estimator:
     def reinitialise(self) -> None:
         """Re-initialise the DAE filter from the actuator filters' current estimates (valid in
         motion: the rigid configuration at s_hat, closed with the velocities of s_hat'), its
-        elastic state undeformed with the initial covariance; the gauge offsets, the actuator
-        filters and the detectors' history carry on. What the divergence watch does, on
-        demand (the service's estimator reset); counted like it."""
+        elastic estimate kept where finite, the covariance the re-initialisation's
+        (``DaeUkfParameters.P0_reinit_tip``); the gauge offsets, the actuator filters and the
+        detectors' history carry on. What the divergence watch does, on demand (the service's
+        estimator reset); not counted as a detection."""
         st = self.kernel_state
         dae, xa = st.dae, st.actuator.x
         if not np.all(np.isfinite(xa)):
             raise ValueError("the actuator filters' estimates are not finite: reset() instead")
         rigid_angles(self.rig, xa[:, 0])  # raises a KinematicsError naming the pose if none
         dae_initialise(dae.x, dae.P, dae.b, dae.J, dae.sdd_prev, xa[:, 0].copy(),
-                       xa[:, 1].copy(), xa[:, 2].copy(), self.c, self._params.tuning,
-                       dae.work, True)
+                       xa[:, 1].copy(), xa[:, 2].copy(), self.c, self._params.tuning.P0_reinit,
+                       dae.work, True, True)
         self._set_initial_estimate()
 
     # -- fault detection -----------------------------------------------------------------

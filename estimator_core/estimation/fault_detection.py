@@ -17,10 +17,13 @@ Two stages around the filters of :mod:`estimator_core.estimation.estimator`:
      legitimately at rest and never arm it; quantised noisy readings (the ``default``
      profile) arm it within ~20 ms. A stuck gauge is excluded (its reading is treated as
      missing) until its reading changes again.
-   - **frozen encoder**: the reading has not changed while the command moved by
-     ``frozen_travel`` (20 encoder steps) and still moves (|s'_cmd| > ``frozen_speed``). While
-     flagged, that drive's update is skipped; the flag clears when the reading changes or the
-     command stops (at rest a frozen encoder cannot be told from a drive at rest).
+   - **frozen encoder**: the same reading ``frozen_samples`` times in a row while the command
+     moves (|s'_cmd| > ``frozen_speed`` throughout) by at least ``frozen_travel`` (20 encoder
+     steps). A drive that stops (a clamp) behind a noisy encoder still changes its reading;
+     a frozen encoder does not. While flagged, that drive's update is skipped; the flag clears
+     when the reading changes or the command stops (at rest a frozen encoder cannot be told
+     from a drive at rest; with exact readings, the ``clean`` profile, neither can a stopped
+     drive).
 
 2. :func:`health_after_step_into`, after both filters:
 
@@ -29,18 +32,25 @@ Two stages around the filters of :mod:`estimator_core.estimation.estimator`:
      rejected (a glitch); after ``encoder_jump_samples`` rejections in a row the drive filter
      takes the new level (its covariance inflated by the innovation: an encoder jump).
    - **gauge offset jump**: ``offset_jump_samples`` consecutive gated readings on one gauge
-     (the default profile's outliers last at most 4 samples) inflate that gauge's offset
-     variance by the innovation squared, so the offset state absorbs the step (the gauge is
-     not dropped).
+     (the default profile's outliers last at most 4 samples) whose innovations stay within
+     ``jump_flatness`` gauge_noise of each other (a step is flat; a model error in a fast
+     motion drifts) and are at most ``max_offset_jump`` inflate that gauge's offset variance
+     by the innovation squared, so
+     the offset state absorbs the step (the gauge is not dropped). A larger innovation is not
+     a zero-offset step (in a violent motion the model's error is): it is left to the
+     divergence watch.
    - **divergence**: the windowed normalised innovation (each used gauge's nu^2 / S before the
      gate, capped at ``nis_cap``, averaged over an exponential window of ``nis_window`` s) above
      ``nis_bound`` for ``divergence_time`` s, or a non-finite or implausible state (tip
      deflection beyond ``deflection_limit``), re-initialises the DAE filter from the actuator
      filters' current estimates (:func:`~estimator_core.estimation.dae_ukf.dae_initialise`;
-     valid in motion) and latches the estimator fault (the closed loop switches the controller
-     off, bumplessly, until it is enabled again).
+     valid in motion: the rigid coordinates from the drive estimates, the elastic estimate kept
+     where finite, the covariance widened to ``P0_reinit_tip``) and latches the estimator
+     fault (the closed loop switches the controller off, bumplessly, until it is enabled
+     again).
    - **drive following**: the command more than ``following_limit`` from the drive estimate
-     for ``following_time`` s (a drive that stops following) latches the fault too.
+     for ``following_time`` s (a drive that stops following; not while its encoder is
+     flagged frozen) latches the fault too.
 
 Every detection is counted per detector (:data:`DETECTORS`) and logged as an event (sample,
 detector, target) in a ring of :data:`EVENT_CAPACITY` rows that the block drains.
@@ -83,9 +93,9 @@ FLAG_NAMES = {**{f"gauge{g + 1}_stuck": FF_GAUGE_STUCK + g for g in range(3)},
 EVENT_CAPACITY = 512
 # the monitor's state vector: per gauge, per drive, then the block's own entries
 MAX_GAUGES = 3
-G_LAST, G_RUN, G_EMA, G_ARMED, G_STUCK, G_GATED_RUN = range(6)
-GAUGE_BLOCK = 6
-D_LAST, D_TRAVEL, D_FROZEN, D_FOLLOW_T, D_PAD = range(5)
+G_LAST, G_RUN, G_EMA, G_ARMED, G_STUCK, G_GATED_RUN, G_NU_MIN, G_NU_MAX = range(8)
+GAUGE_BLOCK = 8
+D_LAST, D_TRAVEL, D_FROZEN, D_FOLLOW_T, D_RUN = range(5)
 DRIVE_BLOCK = 5
 M_BASE = MAX_GAUGES * GAUGE_BLOCK + 2 * DRIVE_BLOCK
 (M_NIS, M_ABOVE, M_LATCH, M_CLOCK, M_EVENTS, M_FLAGS, M_RUN_E0, M_RUN_E1) = range(M_BASE,
@@ -120,16 +130,27 @@ class FaultDetectionParameters:
     stuck_rate: float = 1e-6  # stuck false alarms per gauge-hour allowed at the arming floor
     arming_ratio: float = 0.5  # armed while the increments' rms >= ratio sqrt(2) gauge_noise
     noise_samples: int = 256  # averaging length of the squared increments
-    offset_jump_samples: int = 40  # consecutive gated readings -> offset jump (10 ms)
+    offset_jump_samples: int = 100  # consecutive gated readings -> offset jump (25 ms: long
+    # enough for a model error in a fast motion to drift out of jump_flatness)
+    max_offset_jump: float = 0.05  # 1/m (50 sigma_kappa): a larger innovation is no offset
+    # step (a gauge's zero does not jump that far; large motions do): left to the watch
+    jump_flatness: float = 6.0  # gauge_noise: a step is flat; the gated run's innovations
+    # must stay within this spread (a model error in a fast motion drifts through it)
     encoder_gate: float = 12.0  # |innovation| / sqrt(S) above which an encoder reading is a
     # glitch (nominal runs reach 6.4: the controller's corrections are abrupt for Singer)
-    encoder_jump_samples: int = 8  # consecutive glitches -> the drive filter re-acquires
+    encoder_jump_samples: int = 2  # consecutive glitches -> the drive filter re-acquires (a
+    # glitch is one sample; a drive that stops hard pulls its readings off the Singer model)
     frozen_speed: float = 1e-3  # m/s, |s'_cmd| above which a drive must move
     frozen_travel: float = 20e-6  # m, commanded travel without a reading change -> frozen
+    frozen_samples: int = 20  # ... and at least this many identical readings: a drive at
+    # rest behind a noisy encoder (1 um noise, 1 um steps) repeats a reading 20 times in a row
+    # with probability ~5e-9 per sample, a frozen encoder always does
     nis_window: float = 0.1  # s, exponential window of the normalised innovation
-    nis_bound: float = 6.0  # its bound (nominal and mismatch runs stay below 2.6)
+    nis_bound: float = 24.0  # its bound: nominal and mismatch runs stay below 2.6; a filter
+    # whose gauge is gated for good reaches the cap (25); the self-exciting (5, 20) loop's
+    # bursts of gating stay under it for seconds
     nis_cap: float = 25.0  # per-sample cap of nu^2 / S (the gate squared)
-    divergence_time: float = 0.2  # s above the bound -> re-initialise
+    divergence_time: float = 0.25  # s above the bound -> re-initialise
     deflection_limit: float = 0.3  # m, estimated elastic tip deflection beyond: implausible (the
     # default line deflects the tip by 70 mm)
     following_limit: float = 1e-3  # m, |s_cmd - s_hat| beyond which a drive does not follow
@@ -172,9 +193,12 @@ class FaultDetectionParameters:
             enabled=bool(self.enabled), stuck_samples=self.stuck_samples,
             arming_level=(self.arming_ratio * self.gauge_noise) ** 2 * 2.0,
             noise_alpha=1.0 / self.noise_samples, offset_jump_samples=self.offset_jump_samples,
+            max_offset_jump=float(self.max_offset_jump),
+            jump_spread=float(self.jump_flatness * self.gauge_noise),
             encoder_gate=float(self.encoder_gate),
             encoder_jump_samples=self.encoder_jump_samples,
             frozen_speed=float(self.frozen_speed), frozen_travel=float(self.frozen_travel),
+            frozen_samples=self.frozen_samples,
             nis_alpha=min(1.0, T / self.nis_window), nis_bound=float(self.nis_bound),
             nis_cap=float(self.nis_cap),
             divergence_samples=max(1, int(round(self.divergence_time / T))),
@@ -191,10 +215,13 @@ class FaultTuning(NamedTuple):
     arming_level: float  # squared increment average that arms the stuck detector
     noise_alpha: float
     offset_jump_samples: int
+    max_offset_jump: float
+    jump_spread: float  # 1/m, the largest spread of a gated run's innovations for a step
     encoder_gate: float
     encoder_jump_samples: int
     frozen_speed: float
     frozen_travel: float
+    frozen_samples: int
     nis_alpha: float
     nis_bound: float
     nis_cap: float
@@ -302,12 +329,15 @@ def monitor_readings_into(mon, events, counts, count0, ft, s_raw, k_raw, cmd, s_
             continue
         v = cmd[1, d]
         moving = np.isfinite(v) and abs(v) > ft.frozen_speed
-        if y == mon[o + D_LAST] and np.isfinite(v):
+        if y == mon[o + D_LAST] and moving:
             mon[o + D_TRAVEL] += abs(v) * ft.T
+            mon[o + D_RUN] += 1.0
         else:
             mon[o + D_TRAVEL] = 0.0
+            mon[o + D_RUN] = 0.0
         mon[o + D_LAST] = y
-        frozen = moving and mon[o + D_TRAVEL] >= ft.frozen_travel
+        frozen = (moving and mon[o + D_TRAVEL] >= ft.frozen_travel
+                  and mon[o + D_RUN] + 1.0 >= ft.frozen_samples)
         if frozen and mon[o + D_FROZEN] == 0:
             counts[count0 + DET_ENCODER_FROZEN] += 1
             log_event(mon, events, DET_ENCODER_FROZEN, d, 1.0)
@@ -365,14 +395,21 @@ def health_after_step_into(mon, events, counts, count0, ft, y, gauge_index, ym, 
         n_fin += 1
         if acc[gi] == 0.0:
             _set_flag(mon, FF_GAUGE_GATED + g)
+            if mon[o + G_GATED_RUN] == 0:
+                mon[o + G_NU_MIN] = nu
+                mon[o + G_NU_MAX] = nu
+            mon[o + G_NU_MIN] = min(mon[o + G_NU_MIN], nu)
+            mon[o + G_NU_MAX] = max(mon[o + G_NU_MAX], nu)
             mon[o + G_GATED_RUN] += 1.0
             if mon[o + G_GATED_RUN] >= ft.offset_jump_samples:
-                b = m2 + gi
-                P[b, b] += nu * nu  # the offset may take the step: the next reading passes
-                mon[o + G_GATED_RUN] = 0.0
-                _set_flag(mon, FF_GAUGE_JUMP + g)
-                counts[count0 + DET_OFFSET_JUMP] += 1
-                log_event(mon, events, DET_OFFSET_JUMP, g, nu)
+                flat = mon[o + G_NU_MAX] - mon[o + G_NU_MIN] <= ft.jump_spread
+                if flat and abs(nu) <= ft.max_offset_jump:
+                    b = m2 + gi
+                    P[b, b] += nu * nu  # the offset may take the step: the next reading passes
+                    _set_flag(mon, FF_GAUGE_JUMP + g)
+                    counts[count0 + DET_OFFSET_JUMP] += 1
+                    log_event(mon, events, DET_OFFSET_JUMP, g, nu)
+                mon[o + G_GATED_RUN] = 0.0  # a new run (and spread) from the next reading
         else:
             mon[o + G_GATED_RUN] = 0.0
     if n_fin > 0:
@@ -384,7 +421,8 @@ def health_after_step_into(mon, events, counts, count0, ft, y, gauge_index, ym, 
     for d in range(2):
         o = MAX_GAUGES * GAUGE_BLOCK + d * DRIVE_BLOCK
         c = cmd[0, d]
-        if np.isfinite(c) and abs(c - s_hat[d]) > ft.following_limit:
+        measured = mon[o + D_FROZEN] == 0  # a frozen encoder's drive estimate coasts
+        if np.isfinite(c) and measured and abs(c - s_hat[d]) > ft.following_limit:
             mon[o + D_FOLLOW_T] += 1.0
             if mon[o + D_FOLLOW_T] == ft.following_samples:
                 counts[count0 + DET_DRIVE_FOLLOWING] += 1

@@ -528,6 +528,10 @@ class ClosedLoopRun:
     estimator_residual: np.ndarray
     newton_nonconverged: int
     wall_s: float
+    estimator_flags: np.ndarray  # (N+1,) the estimator's fault flags (fault_detection.FF_*)
+    events: tuple  # the estimator's detections: (sample, detector, target, value) each
+    kappa_true: np.ndarray  # (N+1, n_gauges) true curvature
+    kappa_est: np.ndarray  # (N+1, n_gauges) estimated curvature (offsets not included)
 
     def metrics(self) -> dict:
         traj = self.base_trajectory
@@ -568,6 +572,7 @@ class ClosedLoopRun:
             "command_saturated_samples": int(np.count_nonzero(self.flags & FLAG_SATURATED)),
             "feedthrough_singular_samples": int(np.count_nonzero(self.flags & FLAG_SINGULAR)),
             "fault_samples": int(np.count_nonzero(self.flags & (FLAG_FAULT | FLAG_NONFINITE))),
+            "estimator_fault_samples": int(np.count_nonzero(self.flags & FLAG_ESTIMATOR_FAULT)),
             "diverged": bool(diverged),
             "ee_est_error_rms_mm": 1e3 * float(np.sqrt(np.mean(est_err[in_traj] ** 2))),
             "convergence_time_s": convergence_time(
@@ -597,13 +602,16 @@ def simulate_closed_loop(trajectory: Trajectory, config: ClosedLoopConfig,
     truth0, meas0 = emu.truth(), loop.initial_measurement
     t0 = time.perf_counter()
     light: dict[str, list] = {k: [] for k in ("ee_true", "ee_est", "cmd", "corr", "flags", "res",
-                                              "eres", "p_des")}
+                                              "eres", "p_des", "eflags", "k_true", "k_est")}
+    events: list = []
 
     def keep(e, s, c, p):
-        for k, v in zip(light, (e.ee, s.ee, c.cmd, c.corr, c.flags, e.residual, s.residual, p),
-                        strict=True):
+        for k, v in zip(light, (e.ee, s.ee, c.cmd, c.corr, c.flags, e.residual, s.residual, p,
+                                s.fault_flags, e.kappa, s.kappa), strict=True):
             light[k].append(v)
+        events.extend(est.drain_events())
 
+    est.drain_events()  # (none before the first sample)
     e, s, c, p_des, _ = loop.advance(n_traj)
     keep(e, s, c, p_des)
     done = n_traj
@@ -641,7 +649,10 @@ def simulate_closed_loop(trajectory: Trajectory, config: ClosedLoopConfig,
         flags=first(0, cat["flags"]).astype(np.int64),
         residual=first(truth0.residual, cat["res"]),
         estimator_residual=first(0.0, cat["eres"]),
-        newton_nonconverged=loop.newton_nonconverged, wall_s=wall)
+        newton_nonconverged=loop.newton_nonconverged, wall_s=wall,
+        estimator_flags=first(0, cat["eflags"]).astype(np.int64), events=tuple(events),
+        kappa_true=first(truth0.kappa, cat["k_true"]),
+        kappa_est=first(np.full(len(truth0.kappa), np.nan), cat["k_est"]))
 
 
 STABILITY_P = (1.0, 5.0, 10.0, 20.0)  # s^-2, the issue's grid
@@ -722,11 +733,15 @@ class RestCheck:
     window_maxima_mm: tuple[float, ...]
     saturated_samples: int
     fault_samples: int
+    estimator_fault_samples: int = 0  # samples with the estimator's fault latched
 
     @property
     def stable(self) -> bool:
+        """Within 0.5 mm, never saturated or faulted, and the estimator's fault latch never
+        had to switch the controller off."""
         return bool(np.isfinite(self.max_error_mm) and self.max_error_mm <= 1e3 * REST_BAND
-                    and not self.saturated_samples and not self.fault_samples)
+                    and not self.saturated_samples and not self.fault_samples
+                    and not self.estimator_fault_samples)
 
 
 def rest_check(config: ClosedLoopConfig, seed: int, duration_s: float = REST_DURATION_S,
@@ -761,19 +776,23 @@ def rest_check(config: ClosedLoopConfig, seed: int, duration_s: float = REST_DUR
                      growth_ratio=growth_ratio(maxima) if finite else float("inf"),
                      window_maxima_mm=tuple(float(1e3 * w) for w in maxima),
                      saturated_samples=int(np.count_nonzero(fl & FLAG_SATURATED)),
-                     fault_samples=int(np.count_nonzero(fl & (FLAG_FAULT | FLAG_NONFINITE))))
+                     fault_samples=int(np.count_nonzero(fl & (FLAG_FAULT | FLAG_NONFINITE))),
+                     estimator_fault_samples=int(np.count_nonzero(fl & FLAG_ESTIMATOR_FAULT)))
 
 
 def is_stable(run: ClosedLoopRun, window_s: float = STABILITY_WINDOW_S,
               rest: tuple[RestCheck, ...] = ()) -> bool:
-    """Stable: finite, never saturated or faulted; the tracking error over the last
+    """Stable: finite, never saturated or faulted (the estimator's fault latch, which switches
+    the controller off, included: a loop it had to rescue is not stable); the tracking error
+    over the last
     ``window_s`` of the run is below 1 mm or below its level in the first ``window_s`` after
     the motion (a decaying response; the open loop, with its 0.7 % damped mode, passes); after
     the motion no ``window_s``-window maximum above 0.5 mm exceeds an earlier one by more than
     5 % (growth after the motion); and every at-rest check in ``rest`` stayed within 0.5 mm
     (growth from rest)."""
     m = run.metrics()
-    if m["diverged"] or m["fault_samples"] or m["command_saturated_samples"]:
+    if (m["diverged"] or m["fault_samples"] or m["command_saturated_samples"]
+            or m["estimator_fault_samples"]):
         return False
     err = np.linalg.norm(run.ee_true - run.ee_des, axis=1)
     late = run.t >= run.t[-1] - window_s

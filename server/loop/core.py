@@ -473,6 +473,7 @@ class LoopCore:
         est = self.loop.estimator
         names = ("steps", "newton_nonconverged", "gauge_gated", "gauge_missing",
                  "encoder_missing", "cholesky_repairs")
+        counters = est.counters._asdict()
         return LoopState(
             k=self.k, t=self.k * self.T, mode=self.mode,
             trajectory=None if self.current is None else self.current["summary"],
@@ -485,7 +486,7 @@ class LoopCore:
             gains=self._gains(),
             estimator=EstimatorStatus(
                 tuning=self._estimator_values(),
-                counters={n: int(v) for n, v in zip(names, est.counts, strict=True)}),
+                counters={n: int(counters[n]) for n in names}),
             fault=self.fault, fault_samples=self.fault_samples,
             saturated_samples=self.saturated_samples, halted=self.halted, error=self.error)
 
