@@ -45,6 +45,7 @@ from estimator_core.estimation.fault_detection import (
     clear_latch,
     encoder_gate_result,
     health_after_step_into,
+    latch,
     make_monitor,
     monitor_readings_into,
     reset_monitor,
@@ -488,7 +489,8 @@ class Estimator:
         elastic estimate kept where finite, the covariance the re-initialisation's
         (``DaeUkfParameters.P0_reinit_tip``); the gauge offsets, the actuator filters and the
         detectors' history carry on. What the divergence watch does, on demand (the service's
-        estimator reset); not counted as a detection."""
+        estimator reset); not counted as a detection, but it latches the estimator fault like
+        one: the closed loop switches the controller off while the estimate re-converges."""
         st = self.kernel_state
         dae, xa = st.dae, st.actuator.x
         if not np.all(np.isfinite(xa)):
@@ -497,6 +499,7 @@ class Estimator:
         dae_initialise(dae.x, dae.P, dae.b, dae.J, dae.sdd_prev, xa[:, 0].copy(),
                        xa[:, 1].copy(), xa[:, 2].copy(), self.c, self._params.tuning.P0_reinit,
                        dae.work, True, True)
+        latch(self._monitor)
         self._set_initial_estimate()
 
     # -- fault detection -----------------------------------------------------------------

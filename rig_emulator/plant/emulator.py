@@ -423,6 +423,7 @@ class RigEmulator:
         sensors = SensorState(self._noise.initial_offsets(ng, sp.offset_initial),
                               np.zeros(ng, dtype=np.int64), np.zeros(ng))
         faults = make_fault_state(fault_schedule(config.faults, self.T, ng), ng)
+        self._faults = tuple(config.faults)
         self._state = EmulatorState(np.zeros(2 * self.f + 5), sensors, make_workspace(self.f),
                                     faults)
         self.reset_at_rest(np.asarray(inverse_kinematics(config.rig, ee_start), dtype=float))
@@ -454,6 +455,38 @@ class RigEmulator:
     def commit_batch(self, n: int) -> None:
         """Book n samples a kernel ran on :attr:`kernel_state` (the clock moves on)."""
         self._k += n
+
+    # -- faults --------------------------------------------------------------------------
+    @property
+    def faults(self) -> tuple[FaultSpec, ...]:
+        """The injected faults, in order (the configuration's, then :meth:`add_faults`')."""
+        return self._faults
+
+    def add_faults(self, specs) -> list[tuple[int, int]]:
+        """Inject more faults (validated like EmulatorConfig.faults before anything changes);
+        those already injected keep what they hold. Returns each new fault's (k0, k1): the
+        samples j with k0 <= j < k1 it acts on (on this emulator's clock)."""
+        specs = tuple(specs)
+        EmulatorConfig(rig=self.config.rig, faults=specs)  # validates
+        ng = len(self.rig.gauge_positions)
+        rows = fault_schedule(specs, self.T, ng)
+        old = self._state.faults
+        fs = FaultState(np.ascontiguousarray(np.vstack([old.schedule, rows])),
+                        np.concatenate([old.hold, np.full(len(specs), np.nan)]), old.clock,
+                        old.last, old.cmd)
+        self._state = self._state._replace(faults=fs)
+        self._faults = self._faults + specs
+        return [(int(r[2]), int(r[3])) for r in rows]
+
+    def clear_faults(self) -> int:
+        """Remove every injected fault from the next sample on (the rig's state stays: a
+        clamped drive follows its command again). Returns how many were removed."""
+        n = len(self._faults)
+        old = self._state.faults
+        fs = FaultState(np.zeros((0, 5)), np.zeros(0), old.clock, old.last, old.cmd)
+        self._state = self._state._replace(faults=fs)
+        self._faults = ()
+        return n
 
     # -- state ---------------------------------------------------------------------------
     def reset_at_rest(self, s0: np.ndarray) -> None:

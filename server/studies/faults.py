@@ -22,7 +22,7 @@ import math
 
 import numpy as np
 
-from estimator_core.estimation.fault_detection import DETECTORS, FF_GAUGE_GATED
+from estimator_core.estimation.fault_detection import DETECTORS, FF_GAUGE_GATED, FF_LATCHED
 from rig_emulator.loop.closedloop import CONVERGED_M
 from rig_emulator.plant.faults import FaultSpec
 
@@ -113,3 +113,125 @@ def curvature_bias_recovery(run, nominal, gauge: int, t_from: float, sigma: floa
     if above[-1] == avg.size - 1:
         return None
     return float((above[-1] + 1) * T)
+
+
+# ----------------------------------------------------------------------------- the studies
+
+SIGMA_KAPPA = 1e-3  # 1/m, the unit of the gauge amplitudes (rig_emulator.plant.faults)
+TABLE_HOLD_S = 5.0  # settle hold of the fault table's runs
+TABLE_MODES = ("off", "paper+damping")
+# the fault table: name -> --fault, each on the default line (motion 1.0-1.5 s), mid-motion;
+# drive 1 passes 0.02 m at ~1.29 s, so the clamp stops it there for the rest of the motion
+FAULT_TABLE = {
+    "gauge-nan": "gauge-nan:gauge2:1.2:0.2",
+    "gauge-stuck": "gauge-stuck:gauge2:1.2:0.2",
+    "gauge-offset-2": "gauge-offset:gauge2:1.2:inf:2",
+    "gauge-offset-20": "gauge-offset:gauge2:1.2:inf:20",
+    "gauge-burst": "gauge-burst:gauge2:1.2:0.005:30",
+    "encoder-glitch": "encoder-glitch:drive1:1.2:0:1e-3",
+    "encoder-frozen": "encoder-frozen:drive1:1.2:0.02",
+    "drive-clamp": "drive-clamp:drive1:1.2:0.3:0.02",
+}
+# whether a detector must answer the case (a 2 sigma_kappa step is absorbed without one)
+TABLE_DETECTED = {name: name != "gauge-offset-2" for name in FAULT_TABLE}
+# the controller latch applies where the drive cannot follow (drive following)
+TABLE_LATCH = {name: name == "drive-clamp" for name in FAULT_TABLE}
+FALSE_ALARM_HOLD_S = 20.0
+FALSE_ALARM_MISMATCH = {"ei_scale": 1.03, "ee_mass_scale": 1.10}
+WRONG_START = (5e-3, 1e-3)  # m: --estimator-start-error 5,1
+RESET_AT = {"line": 1.25, "circle": 2.0}  # s: mid-motion estimator resets
+
+
+def trajectories() -> dict:
+    """The default line, circle and p2p (the CLI's defaults)."""
+    from estimator_core.motion.trajectories import (
+        CircleTrajectory,
+        PointToPointTrajectory,
+        default_line,
+    )
+
+    return {"line": default_line(),
+            "circle": CircleTrajectory(center=(0.40, 0.75), radius=0.05, duration=2.0),
+            "p2p": PointToPointTrajectory(waypoints=((0.40, 0.80), (0.50, 0.75), (0.45, 0.70)),
+                                          duration=1.5)}
+
+
+def _config(mode: str, faults=(), mismatch: dict | None = None, start_error=(0.0, 0.0),
+            truth: str = "linear", estimator=None):
+    from dataclasses import replace
+
+    from estimator_core.control.controller import ControllerParameters
+    from estimator_core.estimation.estimator import EstimatorParameters
+    from rig_emulator.loop.closedloop import ClosedLoopConfig
+    from rig_emulator.plant.emulator import EmulatorConfig
+
+    emu = replace(EmulatorConfig(truth=truth, faults=tuple(faults)), **(mismatch or {}))
+    return ClosedLoopConfig(emulator=emu, estimator=estimator or EstimatorParameters(),
+                            controller=ControllerParameters.for_mode(mode), mode=mode,
+                            start_error=start_error)
+
+
+def run_case(trajectory, mode: str, seed: int, hold: float, **config):
+    """One closed-loop run (``config``: see :func:`_config`) with the controller switched on
+    from the start (``mode`` != off), as ``flexrig simulate`` runs it."""
+    from rig_emulator.loop.closedloop import simulate_closed_loop
+
+    return simulate_closed_loop(trajectory, _config(mode, **config),
+                                np.random.default_rng(seed), extra_hold=hold)
+
+
+def table_row(name: str, mode: str, seed: int = 0) -> dict:
+    """The fault table's row of ``name`` (FAULT_TABLE) in ``mode`` on seed ``seed``: the
+    outcome (:func:`fault_outcomes`), the divergences, the latch; for the offset steps the
+    curvature bias's recovery to 0.2 sigma_kappa against the fault-free run."""
+    from rig_emulator.plant.faults import parse_fault
+
+    line = trajectories()["line"]
+    spec = parse_fault(FAULT_TABLE[name])
+    run = run_case(line, mode, seed, TABLE_HOLD_S, faults=(spec,))
+    out = fault_outcomes(run)[0]
+    c = run.estimator_counters
+    out.update(divergences=int(c["divergence"]),
+               latched=bool(np.any(run.estimator_flags >> FF_LATCHED & 1)),
+               detections=detection_counts(c))
+    if spec.kind == "gauge-offset":
+        nominal = run_case(line, mode, seed, TABLE_HOLD_S)
+        out["bias_recovery_s"] = curvature_bias_recovery(run, nominal, spec.target_index,
+                                                         spec.t0, SIGMA_KAPPA)
+    return out
+
+
+def false_alarms(run) -> int:
+    """Detections plus re-initialisations of a fault-free run (every detector counts)."""
+    return int(sum(detection_counts(run.estimator_counters).values()))
+
+
+def reset_mid_motion(trajectory, mode: str, seed: int, t_reset: float,
+                     hold: float = 3.0) -> dict:
+    """The service's estimator reset in motion: the closed loop run to ``t_reset``, the DAE
+    filter re-initialised from the actuator filters (``Estimator.reinitialise``, as
+    ``POST /api/estimator/reset`` does), then on to the end: the time from the reset until
+    the end-effector estimate error stays under 0.5 mm, and its peak over the 0.5 s after."""
+    from rig_emulator.loop.closedloop import ClosedLoop
+
+    cfg = _config(mode)
+    loop = ClosedLoop(cfg, np.random.default_rng(seed), tuple(trajectory.start_point))
+    loop.start(trajectory)
+    T = loop.rig.T
+    n_total = int(round((trajectory.total_duration + hold) / T))
+    kr = int(round(t_reset / T))
+    e, s, *_ = loop.advance(kr)
+    before = np.linalg.norm(s.ee - e.ee, axis=1)
+    loop.estimator.reinitialise()
+    e, s, *_ = loop.advance(n_total - kr)
+    after = np.linalg.norm(s.ee - e.ee, axis=1)
+    above = np.nonzero(~(after < CONVERGED_M))[0]
+    if above.size == 0:
+        conv = 0.0
+    elif above[-1] == after.size - 1:
+        conv = None
+    else:
+        conv = float((above[-1] + 1) * T)
+    return {"convergence_s": conv, "peak_mm": 1e3 * float(np.max(after[:int(0.5 / T)])),
+            "before_max_mm": 1e3 * float(np.max(before)),
+            "latched": bool(loop.estimator.fault_latched)}

@@ -1042,6 +1042,107 @@ def _group_nonlinearity(out: Recorder) -> None:
     out.note("closed loop on the exact truth done")
 
 
+# ----------------------------------------------------------------------------- faults
+
+FAULT_SEEDS = SEEDS  # seeds 0-9 of the false alarms and the wrong start
+DELAY = rel(0.15, 0.002)  # detection delays [s]: a few samples of slack
+RECOVERY = {"kind": "band", "rel": 0.15, "abs": 0.05}  # recovery times [s]
+
+
+def _group_faults(out: Recorder) -> None:
+    """Issue 13: the fault table (every kind on the default line, seed 0, controller off and
+    paper+damping), the false alarms (seeds 0-9, nominal and mismatched truth, line, circle
+    and p2p, both modes, 20 s hold; the exact truth with the second-order n_e = 3 estimator
+    on seed 0), the wrong start (--estimator-start-error +-5,+-1 at rest, seeds 0-9) and the
+    estimator reset in motion (line and circle, seeds 0-9)."""
+    from estimator_core.estimation.dae_ukf import DaeUkfParameters
+    from estimator_core.estimation.estimator import EstimatorParameters
+    from server.studies import faults as fs
+
+    t0 = time.perf_counter()
+    for name, text in fs.FAULT_TABLE.items():
+        for mode in fs.TABLE_MODES:
+            r = fs.table_row(name, mode)
+            cmd = (f"flexrig simulate --json --settle-hold {fs.TABLE_HOLD_S:g} --controller "
+                   f"{mode} --fault {text}")
+            pre = f"table.{name}.{mode}"
+            out.add(f"{pre}.detected", bool(r["detected"]), "", EXACT, cmd, 0)
+            out.add(f"{pre}.detection_delay_s", r["detection_delay_s"], "s", DELAY, cmd, 0)
+            out.add(f"{pre}.peak_ee_est_error_mm", r["peak_ee_est_error_mm"], "mm",
+                    rel(0.15, 0.02), cmd, 0)
+            out.add(f"{pre}.recovery_s", r["recovery_s"], "s", RECOVERY, cmd, 0)
+            out.add(f"{pre}.divergences", r["divergences"], "", EXACT, cmd, 0)
+            out.add(f"{pre}.latched", bool(r["latched"]), "", EXACT, cmd, 0)
+            if "bias_recovery_s" in r:
+                out.add(f"{pre}.bias_recovery_s", r["bias_recovery_s"], "s", RECOVERY,
+                        f"{cmd} (the estimated curvature minus the fault-free run's, 0.1 s "
+                        "average, under 0.2 sigma_kappa)", 0)
+    out.note(f"fault table: {len(fs.FAULT_TABLE)} kinds x 2 modes, "
+             f"{time.perf_counter() - t0:.0f} s")
+    t0 = time.perf_counter()
+    total = 0
+    for tname, traj in fs.trajectories().items():
+        for truth_name, mismatch in (("nominal", None), ("mismatch", fs.FALSE_ALARM_MISMATCH)):
+            for mode in fs.TABLE_MODES:
+                n = 0
+                for seed in FAULT_SEEDS:
+                    n += fs.false_alarms(fs.run_case(traj, mode, seed, fs.FALSE_ALARM_HOLD_S,
+                                                     mismatch=mismatch))
+                total += n
+                extra = (" --truth-ei-scale 1.03 --truth-ee-mass-scale 1.10"
+                         if mismatch else "")
+                out.add(f"false_alarms.{tname}.{truth_name}.{mode}", n, "", EXACT,
+                        f"flexrig simulate --json --trajectory {tname} --controller {mode} "
+                        f"--settle-hold {fs.FALSE_ALARM_HOLD_S:g}{extra}: fault_detections "
+                        f"summed over seeds 0-9", None)
+    second = EstimatorParameters(dae=DaeUkfParameters(n_modes=3, kinematics="second-order"))
+    for tname, traj in fs.trajectories().items():
+        for mode in fs.TABLE_MODES:
+            n = fs.false_alarms(fs.run_case(traj, mode, 0, fs.TABLE_HOLD_S, truth="exact",
+                                            estimator=second))
+            total += n
+            out.add(f"false_alarms.{tname}.exact.{mode}", n, "", EXACT,
+                    f"flexrig simulate --json --trajectory {tname} --controller {mode} "
+                    f"--truth exact --estimator-kinematics second-order --estimator-modes 3 "
+                    f"--settle-hold {fs.TABLE_HOLD_S:g}: fault_detections", 0)
+    out.add("false_alarms.total", total, "", EXACT, "every false-alarm run above", None)
+    out.note(f"false alarms: {total} in {time.perf_counter() - t0:.0f} s")
+    t0 = time.perf_counter()
+    line = fs.trajectories()["line"]
+    worst = 0.0
+    for sign in (1.0, -1.0):
+        err = (sign * fs.WRONG_START[0], sign * fs.WRONG_START[1])
+        arg = f"{1e3 * err[0]:g},{1e3 * err[1]:g}"
+        for mode in fs.TABLE_MODES:
+            for seed in FAULT_SEEDS:
+                m = fs.run_case(line, mode, seed, 0.0, start_error=err).metrics()
+                conv = m["convergence_time_s"]
+                worst = max(worst, float("inf") if conv is None else conv)
+                out.add(f"wrong_start.{arg}.{mode}.seed{seed}.convergence_time_s", conv, "s",
+                        RECOVERY, f"flexrig simulate --json --controller {mode} "
+                        f"--settle-hold 0 --estimator-start-error {arg} --seed {seed}", seed)
+    out.add("wrong_start.worst_convergence_time_s", worst, "s", RECOVERY,
+            "every wrong start above", None)
+    worst_reset = 0.0
+    for tname, t_reset in fs.RESET_AT.items():
+        traj = fs.trajectories()[tname]
+        for mode in fs.TABLE_MODES:
+            for seed in FAULT_SEEDS:
+                r = fs.reset_mid_motion(traj, mode, seed, t_reset)
+                conv = r["convergence_s"]
+                worst_reset = max(worst_reset, float("inf") if conv is None else conv)
+                cmd = (f"server.studies.faults.reset_mid_motion({tname}, {mode!r}, {seed}, "
+                       f"t_reset={t_reset:g})")
+                out.add(f"reset_in_motion.{tname}.{mode}.seed{seed}.convergence_s", conv, "s",
+                        RECOVERY, cmd, seed)
+                out.add(f"reset_in_motion.{tname}.{mode}.seed{seed}.peak_mm", r["peak_mm"],
+                        "mm", rel(0.15, 0.02), cmd, seed)
+    out.add("reset_in_motion.worst_convergence_s", worst_reset, "s", RECOVERY,
+            "every reset above", None)
+    out.note(f"wrong start worst {worst:.3f} s, reset in motion worst {worst_reset:.3f} s, "
+             f"{time.perf_counter() - t0:.0f} s")
+
+
 # ----------------------------------------------------------------------------- groups
 
 
@@ -1070,6 +1171,8 @@ GROUPS: dict[str, Group] = {
     "exact-stability": Group(_group_exact_stability, True, "the stability map and the at-rest "
                                                            "check of the gain box on the exact "
                                                            "truth (seed 0)"),
+    "faults": Group(_group_faults, True, "the fault table, the false alarms, the wrong start "
+                                         "and the estimator reset in motion"),
 }
 
 

@@ -49,10 +49,12 @@ README_PATH = ROOT / "README.md"
 # rig_emulator and their subpackages (the numba cache key): the estimator figures are computed
 # in server/studies/evaluation.py, the runs and the tolerances are defined in
 # server/studies/figure_groups.py, the timings in server/studies/bench.py, the trajectory set
-# of the geometric nonlinearity in server/studies/nonlinearity.py (rendering,
+# of the geometric nonlinearity in server/studies/nonlinearity.py, the fault studies in
+# server/studies/faults.py (rendering,
 # server/studies/figure_render.py, changes no number and is left out)
 STAMP_EXTRA = ("server/studies/evaluation.py", "server/studies/figure_groups.py",
-               "server/studies/bench.py", "server/studies/nonlinearity.py")
+               "server/studies/bench.py", "server/studies/nonlinearity.py",
+               "server/studies/faults.py")
 
 
 def document_paths() -> list[Path]:
