@@ -168,6 +168,31 @@ class EstimatorUpdate(Request):
         return value if value is None else check(info.field_name, value)
 
 
+FAULT_KINDS = ("gauge-nan", "gauge-stuck", "gauge-offset", "gauge-burst", "encoder-glitch",
+               "encoder-frozen", "drive-clamp")  # rig_emulator.plant.faults.FAULT_KINDS
+FaultKind = Literal[FAULT_KINDS]  # type: ignore[valid-type]
+
+
+class FaultRequest(Request):
+    """One fault to inject into the emulated rig: the fields of ``flexrig simulate --fault
+    KIND:TARGET:T0:DURATION[:PARAM]`` (docs/faults.md)."""
+
+    kind: FaultKind = Field(description=f"one of {', '.join(FAULT_KINDS)}")  # type: ignore
+    target: Literal["gauge1", "gauge2", "gauge3", "drive1", "drive2"] = Field(
+        description="gauge1..gauge3 for the gauge kinds, drive1 or drive2 for the encoder and "
+                    "drive kinds")
+    t0: NonNegativeNumber | None = Field(
+        default=None, description="start in s on the loop's clock (the state's t); default: "
+                                  "the next sample")
+    duration: NonNegativeNumber | None = Field(
+        default=None, description="s; null or absent: to the end (inf); encoder-glitch takes "
+                                  "0 (one sample)")
+    param: Number | None = Field(
+        default=None, description="the amplitude in sigma_kappa (gauge-offset, gauge-burst), "
+                                  "the jump in m (encoder-glitch), the position in m "
+                                  "(drive-clamp); the other kinds take none")
+
+
 def given_fields(model: BaseModel) -> dict[str, Any]:
     """The fields a request set (None = not given)."""
     return {k: v for k, v in model.model_dump(exclude_none=True).items()}

@@ -42,6 +42,7 @@ from server.api_models import (
     ControllerUpdate,
     ErrorReply,
     EstimatorUpdate,
+    FaultRequest,
     GainsReply,
     GainsUpdate,
     HealthReply,
@@ -56,9 +57,12 @@ from server.api_models import (
 from server.jsonable import jsonable as _jsonable
 from server.protocol import (
     ClearFault,
+    ClearFaults,
     Command,
+    GetFaults,
     GetGains,
     GetState,
+    InjectFault,
     LoopState,
     Reply,
     ResetEstimator,
@@ -354,8 +358,30 @@ def _add_api_routes(app: FastAPI, runtime: Runtime, authorized: Callable) -> Non
     @app.post("/api/estimator/reset", response_model=AppliedReply, tags=["estimator"],
               **mutating)
     async def reset_estimator() -> dict:
-        """Restart the estimator from the current measurements."""
+        """Re-initialise the estimator's DAE filter from the actuator filters' current
+        estimates (valid in motion); the controller is switched off while the estimate
+        re-converges (enable it again to acknowledge). ``how``: "reinitialised", or "at_rest"
+        when the drive estimates were not finite (the whole estimator restarted at rest)."""
         reply = await loop_command(runtime, ResetEstimator())
+        return applied(reply)
+
+    @app.post("/api/faults", response_model=AppliedReply, tags=["faults"], **mutating)
+    async def inject_fault(body: FaultRequest) -> dict:
+        """Inject a fault into the emulated rig (docs/faults.md): the fields of ``flexrig
+        simulate --fault``. Replies with every injected fault (``sample``: the first sample
+        it acts on) and the estimator's detectors."""
+        reply = await loop_command(runtime, InjectFault(**given_fields(body)))
+        return applied(reply)
+
+    @app.get("/api/faults", tags=["faults"])
+    async def get_faults() -> dict:
+        """The injected faults and the estimator's fault detectors (flags, latch, counts)."""
+        return _jsonable(to_plain((await loop_command(runtime, GetFaults())).result))
+
+    @app.delete("/api/faults", response_model=AppliedReply, tags=["faults"], **mutating)
+    async def clear_faults() -> dict:
+        """Remove every injected fault from the next sample on (``removed``: how many)."""
+        reply = await loop_command(runtime, ClearFaults())
         return applied(reply)
 
     @app.post("/api/fault/clear", response_model=AppliedReply, tags=["controller"],
@@ -629,7 +655,7 @@ def _tag_message(kind: str, given: Any) -> str:
     return f"expected a JSON object with \"type\": one of {types}"
 
 
-BODY_MODELS = {"/api/stop": StopRequest, "/api/gains": GainsUpdate,
+BODY_MODELS = {"/api/stop": StopRequest, "/api/gains": GainsUpdate, "/api/faults": FaultRequest,
                "/api/controller": ControllerUpdate, "/api/estimator": EstimatorUpdate}
 
 

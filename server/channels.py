@@ -143,6 +143,8 @@ CHANNELS: tuple[Channel, ...] = (
     Channel("nis", "1", group="consistency", label="NIS", chart="nis", role="meas",
             display=_NIS),
     Channel("nees", "1", group="consistency", label="NEES"),
+    Channel("estimator_flags", "", "int", group="consistency",
+            label="estimator fault flags (estimator_core.estimation.fault_detection.FF_*)"),
     Channel("loop_mode_code", "", "code", group="loop", label="loop mode", codes=LOOP_MODES),
     *_shape(),
     # computed by the hub from ring columns (not ring columns of their own)

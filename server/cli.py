@@ -436,12 +436,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_json(p)
     p.set_defaults(func=_cmd_bench, _parser=p)
 
+    from server.studies.figure_groups import GROUPS
+
     p = sub.add_parser("figures", help="compute every figure the README and docs/ state, pin "
                                        "them in docs/figures.json and render their tables",
                        description="Run every measurement the README and docs/ state (groups: "
-                                   "model, fig3, openloop, estimator, filterpy, controller, "
-                                   "stability, at-rest, bench, nonlinearity; the whole set "
-                                   "takes tens of "
+                                   f"{', '.join(GROUPS)}; the whole set takes tens of "
                                    "minutes), write docs/figures.json stamped with a hash of "
                                    "the numerical sources and render the marked tables of "
                                    "README.md and docs/*.md from it. --check recomputes and "

@@ -180,6 +180,33 @@ class ClearFault(Command):
 
 
 @dataclass(frozen=True)
+class InjectFault(Command):
+    """Inject one fault into the emulated rig (``rig_emulator.plant.faults``): the fields of
+    ``flexrig simulate --fault``; ``t0`` on the loop's clock (s; None: the next sample),
+    ``duration`` None: to the end (inf)."""
+
+    name: ClassVar[str] = "inject_fault"
+    _none_allowed: ClassVar[frozenset[str]] = frozenset({"t0", "duration", "param"})
+    kind: str
+    target: str
+    t0: float | None = None
+    duration: float | None = None
+    param: float | None = None
+
+
+@dataclass(frozen=True)
+class GetFaults(Command):
+    name: ClassVar[str] = "get_faults"
+
+
+@dataclass(frozen=True)
+class ClearFaults(Command):
+    """Remove every injected fault from the next sample on."""
+
+    name: ClassVar[str] = "clear_faults"
+
+
+@dataclass(frozen=True)
 class Shutdown(Command):
     """End the loop process (answered by the pacer, not the loop core)."""
 
@@ -189,9 +216,9 @@ class Shutdown(Command):
 #: The loop core's commands by wire name (Shutdown is the process's).
 COMMANDS: dict[str, type[Command]] = {c.name: c for c in (
     GetState, GetGains, SetGains, SetController, StartTrajectory, Stop, SetEstimator,
-    ResetEstimator, ClearFault)}
+    ResetEstimator, ClearFault, InjectFault, GetFaults, ClearFaults)}
 #: Commands that change nothing (not counted as applied, not logged).
-QUERIES = (GetState, GetGains)
+QUERIES = (GetState, GetGains, GetFaults)
 
 
 @dataclass(frozen=True)
@@ -337,6 +364,44 @@ class EstimatorTuning:
 @dataclass(frozen=True)
 class EstimatorReset:
     reset_k: int
+    # "reinitialised": the DAE filter from the actuator filters (valid in motion), or
+    # "at_rest": the whole estimator at rest at the last readings (non-finite drive estimates)
+    how: str = "reinitialised"
+
+
+@dataclass(frozen=True)
+class InjectedFault:
+    """One injected fault and the samples [sample, end_sample) it acts on (end_sample None:
+    to the end)."""
+
+    kind: str
+    target: str
+    t0: float
+    duration: float | None  # None: inf
+    param: float | None
+    sample: int
+    end_sample: int | None
+
+
+@dataclass(frozen=True)
+class EstimatorHealth:
+    """The estimator's fault detectors (``estimator_core.estimation.fault_detection``): the
+    flags after the last sample (bits and names), the latch, the detections per detector."""
+
+    flags: int
+    flag_names: tuple[str, ...]
+    latched: bool
+    detections: dict[str, int]
+
+
+@dataclass(frozen=True)
+class FaultsState:
+    """The reply to :class:`GetFaults`, :class:`InjectFault` and :class:`ClearFaults`."""
+
+    source: str  # the rig source the faults act on ("emulated")
+    faults: tuple[InjectedFault, ...]
+    removed: int  # faults ClearFaults removed (0 otherwise)
+    health: EstimatorHealth
 
 
 @dataclass(frozen=True)
@@ -357,6 +422,7 @@ class ControllerStatus:
 class EstimatorStatus:
     tuning: EstimatorTuning
     counters: dict[str, int]
+    health: EstimatorHealth | None = None
 
 
 @dataclass(frozen=True)
@@ -378,10 +444,11 @@ class LoopState:
     saturated_samples: int
     halted: bool
     error: str | None
+    faults: tuple[InjectedFault, ...] = ()  # injected into the emulated rig
 
 
 Result = (Gains | ControllerState | TrajectoryStarted | Stopping | EstimatorTuning
-          | EstimatorReset | FaultCleared | LoopState | None)
+          | EstimatorReset | FaultCleared | FaultsState | LoopState | None)
 
 
 # ----------------------------------------------------------------------------- replies, events

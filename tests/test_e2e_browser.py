@@ -346,3 +346,26 @@ def test_the_3d_view_panel_maximises_and_shows_the_deflection_factor(page, serve
         "() => !document.querySelector('#viser-panel').classList.contains('maximized')")
     assert page.locator("#viser-panel").bounding_box()["width"] == pytest.approx(small["width"])
     assert not page.errors, page.errors
+
+
+# ----------------------------------------------------------------------------- issue 13
+
+
+def test_the_estimator_health_panel_shows_a_detected_fault(page, server):
+    """A stuck gauge injected through POST /api/faults shows on the estimator-health panel
+    (the detectors' counts from the state); a reset's latch shows as LATCHED."""
+    base, _ = server
+    page.wait_for_function("() => document.getElementById('estimator-faults').textContent "
+                           "!== '–'", timeout=15_000)
+    t = _get(base + "/api/state")[1]["t"]
+    _send(base, "POST", "/api/faults", {"kind": "gauge-stuck", "target": "gauge2",
+                                        "t0": t + 0.2, "duration": 0.3})
+    page.wait_for_function("() => document.getElementById('estimator-faults').textContent"
+                           ".includes('gauge stuck')", timeout=20_000)
+    _send(base, "POST", "/api/estimator/reset")
+    page.wait_for_function("() => document.getElementById('estimator-faults').textContent"
+                           ".includes('LATCHED')", timeout=20_000)
+    assert page.locator("#estimator-faults").get_attribute("class") == "bad"
+    _send(base, "DELETE", "/api/faults")
+    _send(base, "POST", "/api/controller", {"enabled": False})
+    assert not page.errors, page.errors

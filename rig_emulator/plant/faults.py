@@ -23,7 +23,8 @@ on the ADC's output. ``duration`` may be ``inf`` (the fault lasts to the end of 
 **drive-clamp**: while the fault lasts, the drive's servo is commanded min(s_cmd, PARAM) with
 s'_cmd = s''_cmd = 0 wherever the command is beyond PARAM (max(s_cmd, PARAM) if the drive is
 already beyond PARAM at t0: it may not cross PARAM coming back either). The drive decelerates
-under its own servo and stays at PARAM as at an end stop; the encoder keeps reading where the
+under its own servo (overshooting a little: 0.4 mm from 0.2 m/s) and stays at PARAM as at
+an end stop; the encoder keeps reading where the
 drive really is, and the loop is not told: the command it computes (and records) is unchanged.
 After the fault the servo follows the command again.
 """

@@ -42,17 +42,23 @@ from server.protocol import (
     QUERIES,
     STOP_DURATION_S,
     ClearFault,
+    ClearFaults,
     Command,
     ControllerState,
     ControllerStatus,
+    EstimatorHealth,
     EstimatorReset,
     EstimatorStatus,
     EstimatorTuning,
     Event,
     FaultCleared,
+    FaultsState,
     Gains,
+    GetFaults,
     GetGains,
     GetState,
+    InjectedFault,
+    InjectFault,
     LoopState,
     MotionSummary,
     PartSummary,
@@ -141,7 +147,11 @@ class LoopCore:
             SetEstimator: self._set_estimator,
             ResetEstimator: self._reset_estimator,
             ClearFault: self._clear_fault,
+            InjectFault: self._inject_fault,
+            GetFaults: self._get_faults,
+            ClearFaults: self._clear_faults,
         }
+        self._injected: list[InjectedFault] = []
 
     @property
     def truth(self) -> str:
@@ -226,6 +236,9 @@ class LoopCore:
             return
         k0 = self.k
         self.k += n
+        for sample, detector, target, value in self.loop.estimator.drain_events():
+            self._event("estimator_detection", sample=sample, detector=detector,
+                        target=target, value=value, onset=value != 0.0)
         if np.all(np.isfinite(emu.s_meas[-1])):
             self._last_s_meas[:] = emu.s_meas[-1]
         self.commanded_pose = (float(p_des[-1, 0]), float(p_des[-1, 1]))
@@ -275,6 +288,7 @@ class LoopCore:
         r[:, ci["flags"]] = ctl.flags
         r[:, ci["nis"]] = est.nis
         r[:, ci["nees"]] = _nees2(est.ee - emu.ee, est.ee_cov)
+        r[:, ci["estimator_flags"]] = est.fault_flags
         r[:, ci["loop_mode_code"]] = float(LOOP_MODES.index(self.mode))
         r[:, ci["s1_true"]:ci["s1_true"] + 2] = emu.s
         for prefix, q in (("true", emu.q), ("est", est.q)):
@@ -456,9 +470,63 @@ class LoopCore:
         return self._estimator_values()
 
     def _reset_estimator(self, cmd: ResetEstimator) -> EstimatorReset:
-        self.loop.estimator.reset(self._last_s_meas.copy())
-        self._event("estimator_reset")
-        return EstimatorReset(reset_k=self.k)
+        """Re-initialise the DAE filter from the actuator filters (valid in motion; the
+        controller is switched off while the estimate re-converges, as after the divergence
+        watch); the whole estimator at rest at the last readings only when the actuator
+        filters' estimates are not finite."""
+        est = self.loop.estimator
+        if np.all(np.isfinite(est.xa)):
+            est.reinitialise()
+            how = "reinitialised"
+        else:
+            est.reset(self._last_s_meas.copy(), sample=self.k)
+            how = "at_rest"
+        self._event("estimator_reset", how=how)
+        return EstimatorReset(reset_k=self.k, how=how)
+
+    # faults
+    def _health(self) -> EstimatorHealth:
+        from estimator_core.estimation.fault_detection import DETECTORS, flag_names
+
+        est = self.loop.estimator
+        counters = est.counters._asdict()
+        return EstimatorHealth(flags=est.fault_flags, flag_names=tuple(flag_names(
+            est.fault_flags)), latched=est.fault_latched,
+            detections={name: int(counters[name]) for name in DETECTORS})
+
+    def _faults_state(self, removed: int = 0) -> FaultsState:
+        return FaultsState(source="emulated", faults=tuple(self._injected), removed=removed,
+                           health=self._health())
+
+    def _inject_fault(self, cmd: InjectFault) -> FaultsState:
+        from rig_emulator.plant.faults import FaultSpec
+
+        now = self.k * self.T
+        t0 = now + self.T if cmd.t0 is None else cmd.t0
+        if not isinstance(t0, (int, float)) or isinstance(t0, bool):
+            raise TypeError(f"t0 must be a number of seconds on the loop's clock, got {t0!r}")
+        if t0 < now:
+            raise ValueError(f"t0 = {t0:g} s is in the past: the loop is at t = {now:.4f} s "
+                             f"(give t0 >= {now:.4f} s, or leave it out for the next sample)")
+        duration = math.inf if cmd.duration is None else cmd.duration
+        spec = FaultSpec(cmd.kind, cmd.target, float(t0), duration, cmd.param)  # validates
+        (k0, k1), = self.loop.emulator.add_faults((spec,))
+        fault = InjectedFault(kind=spec.kind, target=spec.target, t0=spec.t0,
+                              duration=None if math.isinf(spec.duration) else spec.duration,
+                              param=spec.param, sample=k0,
+                              end_sample=None if math.isinf(spec.duration) else k1)
+        self._injected.append(fault)
+        self._event("fault_injected", fault=fault)
+        return self._faults_state()
+
+    def _get_faults(self, cmd: GetFaults) -> FaultsState:
+        return self._faults_state()
+
+    def _clear_faults(self, cmd: ClearFaults) -> FaultsState:
+        removed = self.loop.emulator.clear_faults()
+        self._injected.clear()
+        self._event("faults_cleared", removed=removed)
+        return self._faults_state(removed)
 
     def _clear_fault(self, cmd: ClearFault) -> FaultCleared:
         if self.halted:
@@ -486,9 +554,10 @@ class LoopCore:
             gains=self._gains(),
             estimator=EstimatorStatus(
                 tuning=self._estimator_values(),
-                counters={n: int(counters[n]) for n in names}),
+                counters={n: int(counters[n]) for n in names}, health=self._health()),
             fault=self.fault, fault_samples=self.fault_samples,
-            saturated_samples=self.saturated_samples, halted=self.halted, error=self.error)
+            saturated_samples=self.saturated_samples, halted=self.halted, error=self.error,
+            faults=tuple(self._injected))
 
 
 def checked_start_mode(mode) -> str:

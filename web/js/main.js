@@ -187,6 +187,23 @@ function updateStatusText() {
   $("sim-time").textContent = Number.isFinite(dash.lastT) ? `${dash.lastT.toFixed(2)} s` : "–";
   const inside = dash.stats.nisInside;
   $("nis-inside").textContent = Number.isFinite(inside) ? `${(inside * 100).toFixed(1)} % of ${dash.stats.nisCount}` : "–";
+  showEstimatorHealth(st && st.estimator ? st.estimator.health : null);
+}
+
+/** The estimator's fault detectors (GET /api/state estimator.health): the flags set now, the
+ *  latch (the controller is off until it is switched on again) and the detections so far. */
+function showEstimatorHealth(h) {
+  const el = $("estimator-faults");
+  if (!h) { el.textContent = "–"; el.className = ""; return; }
+  const counts = Object.entries(h.detections || {}).filter(([, n]) => n > 0)
+    .map(([name, n]) => `${name.replace(/_/g, " ")} ${n}`);
+  const now = (h.flag_names || []).filter((n) => n !== "latched");
+  const parts = [];
+  if (h.latched) parts.push("LATCHED: controller off until switched on");
+  if (now.length) parts.push(`now: ${now.join(", ")}`);
+  if (counts.length) parts.push(`detected: ${counts.join(", ")}`);
+  el.textContent = parts.length ? parts.join(" · ") : "none";
+  el.className = h.latched ? "bad" : (now.length ? "warn" : "");
 }
 setInterval(updateStatusText, 250);
 
