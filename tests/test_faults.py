@@ -261,3 +261,16 @@ def test_bad_fault_options_are_refused_before_anything_runs(capsys, args, words)
     err = out.err
     for w in words:
         assert w in err, err
+
+
+def test_no_false_alarm_on_the_exact_truth_with_the_second_order_estimator():
+    """The geometrically exact truth with the variant issue 12 recommends (second-order
+    kinematics, n_e = 3) on the default line's readings, seed 0, controller off (the open
+    loop: the closed-loop kernel of that pairing compiles for minutes on a cold cache; both
+    modes on every trajectory with a 5 s hold: flexrig figures)."""
+    from server.studies.evaluation import estimate_run
+    from server.studies.nonlinearity import case_run, estimator_parameters
+
+    est = estimate_run(case_run("line", "exact"), estimator_parameters("second-order", 3),
+                       baselines=False)
+    assert fs.detection_counts(est.counters) == dict.fromkeys(DETECTORS, 0), est.counters

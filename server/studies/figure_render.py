@@ -575,6 +575,50 @@ def render_exact_stability(f: dict) -> str:
             "the tip within 0.5 mm): " + "; ".join(rest))
 
 
+def render_fault_table(f: dict) -> str:
+    """The fault table (group ``faults``): each kind on the default line, seed 0, controller
+    off and paper+damping."""
+    from server.studies.faults import FAULT_TABLE, TABLE_MODES
+
+    def cell(name: str, mode: str) -> str:
+        pre = f"faults.table.{name}.{mode}."
+        det = _v(f, pre + "detected")
+        delay = _v(f, pre + "detection_delay_s")
+        d = (f"yes, {sig(1e3 * delay)} ms" if det and delay is not None
+             else ("yes" if det else "no"))
+        rec = _v(f, pre + "recovery_s")
+        out = (f"{d} / {sig(_v(f, pre + 'peak_ee_est_error_mm'))} / "
+               f"{'never' if rec is None else sig(rec)} / {int(_v(f, pre + 'divergences'))} / "
+               f"{'yes' if _v(f, pre + 'latched') else 'no'}")
+        if pre + "bias_recovery_s" in f:
+            b = _v(f, pre + "bias_recovery_s")
+            out += f"; bias < 0.2 σ_κ after {'never' if b is None else sig(b) + ' s'}"
+        return out
+
+    head = ("| fault (`--fault`) | " + " | ".join(f"`{m}`: detected (delay) / peak error [mm] "
+                                                  f"/ recovery [s] / divergences / latched"
+                                                  for m in TABLE_MODES) + " |")
+    rows = [head, "|---|" + "---|" * len(TABLE_MODES)]
+    for name, text in FAULT_TABLE.items():
+        rows.append(f"| `{text}` | " + " | ".join(cell(name, m) for m in TABLE_MODES) + " |")
+    return "\n".join(rows)
+
+
+def render_fault_text(f: dict) -> str:
+    """False alarms, the wrong start and the reset in motion (group ``faults``)."""
+    total = int(_v(f, "faults.false_alarms.total"))
+    worst = _v(f, "faults.wrong_start.worst_convergence_time_s")
+    reset = _v(f, "faults.reset_in_motion.worst_convergence_s")
+    return (f"False alarms: {total} detections and re-initialisations in all — seeds 0–9, "
+            "nominal and mismatched truth (EI × 1.03, end-effector mass × 1.10), default line, "
+            "circle and p2p, controller off and `paper+damping`, 20 s settle hold (120 runs), "
+            "and the exact truth with the second-order n_e = 3 estimator (seed 0). Wrong start "
+            "(`--estimator-start-error ±5,±1`, seeds 0–9, both modes): the estimate within "
+            f"0.5 mm for good after at most {sig(worst)} s. The estimator reset in motion "
+            "(`POST /api/estimator/reset`: the default line at 1.25 s and the circle at 2.0 s, "
+            f"seeds 0–9, both modes): within 0.5 mm for good after at most {sig(reset)} s.")
+
+
 @dataclass(frozen=True)
 class Renderer:
     render: Callable[[dict], str]
@@ -601,6 +645,8 @@ RENDERERS: dict[str, Renderer] = {
     "nonlinearity-checks": Renderer(render_nonlinearity_checks, ("nonlinearity",)),
     "nonlinearity-closed-loop": Renderer(render_nonlinearity_closed_loop, ("nonlinearity",)),
     "exact-stability": Renderer(render_exact_stability, ("exact-stability",)),
+    "fault-table": Renderer(render_fault_table, ("faults",)),
+    "fault-text": Renderer(render_fault_text, ("faults",)),
 }
 MARKER = re.compile(r"(<!-- figures:([a-z0-9-]+) -->)(.*?)(<!-- /figures -->)", re.DOTALL)
 
