@@ -852,7 +852,7 @@ def test_a_fault_injected_through_the_api_is_detected_and_cleared(api):
     ({"kind": "gauge-drift", "target": "gauge2"}, ["kind"]),
     ({"kind": "gauge-offset", "target": "drive1", "param": 3}, ["gauge1, gauge2, gauge3"]),
     ({"kind": "gauge-nan", "target": "gauge2", "duration": 1, "param": 3}, ["takes no PARAM"]),
-    ({"kind": "gauge-nan", "target": "gauge2", "t0": 0.0, "duration": 1}, ["in the past"]),
+    ({"kind": "gauge-nan", "target": "gauge2", "t0": 0.0, "duration": 1}, ["not in the future"]),
     ({"kind": "gauge-nan", "target": "gauge2", "duration": -1}, ["duration"]),
     ({"kind": "gauge-nan", "target": "gauge2", "when": 1}, ["when"]),
 ])

@@ -13,6 +13,8 @@ import pytest
 
 from estimator_core.estimation.fault_detection import (
     DETECTORS,
+    G_ARMED,
+    GAUGE_BLOCK,
     FaultDetectionParameters,
     flag_names,
     stuck_samples,
@@ -171,8 +173,13 @@ def test_no_false_alarm_at_rest(sensors):
     loop = ClosedLoop(cfg, np.random.default_rng(0), HOME_POSE)
     loop.start(HoldTrajectory(HOME_POSE))
     e, *_ = loop.advance(40000)
+    mon = loop.estimator.kernel_state.monitor
+    armed = [bool(mon[g * GAUGE_BLOCK + G_ARMED]) for g in range(3)]
     if sensors == "clean":
         assert np.all(np.diff(e.kappa_meas[:, 1]) == 0.0)  # exact readings do repeat
+        assert armed == [False] * 3
+    else:
+        assert armed == [True] * 3  # the noise arms the stuck detector, and it stays quiet
     assert fs.detection_counts(loop.estimator.counters._asdict()) == dict.fromkeys(DETECTORS, 0)
 
 
@@ -198,6 +205,29 @@ def test_fault_table_bounds_on_seed_0(name):
             assert r["detection_delay_s"] <= 8 * T, what
 
 
+def test_fault_table_matches_its_pinned_figures():
+    """Seed 0 of the fault table against docs/figures.json (group faults), each figure within
+    its tolerance: the table the docs render is the one the code computes."""
+    from server.studies.figure_groups import within
+    from server.studies.figures import FIGURES_PATH
+
+    figures = json.loads(FIGURES_PATH.read_text())["figures"]
+    pins = {k: v for k, v in figures.items() if k.startswith("faults.table.")}
+    assert len(pins) >= 6 * len(fs.FAULT_TABLE) * len(fs.TABLE_MODES), "faults group missing"
+    moved = []
+    for name in fs.FAULT_TABLE:
+        for mode in fs.TABLE_MODES:
+            r = fs.table_row(name, mode)
+            for key in ("detected", "detection_delay_s", "peak_ee_est_error_mm", "recovery_s",
+                        "divergences", "latched", "bias_recovery_s"):
+                pin = pins.get(f"faults.table.{name}.{mode}.{key}")
+                if pin is None:
+                    continue
+                if not within(pin["tolerance"], pin["value"], r[key]):
+                    moved.append((name, mode, key, pin["value"], r[key]))
+    assert not moved, moved
+
+
 def test_no_false_alarms_on_seeds_0_to_2():
     """Nominal and mismatched truth, default line, circle and p2p, both modes, settle hold 0:
     no detection and no re-initialisation (seeds 0-9 with a 20 s hold: flexrig figures)."""
@@ -215,18 +245,23 @@ def test_no_false_alarms_on_seeds_0_to_2():
 
 @pytest.mark.parametrize("sign", [1.0, -1.0])
 def test_a_wrong_start_converges_within_half_a_second(sign):
+    """--estimator-start-error +-5,+-1 at rest (before the line's motion), seeds 0-2."""
     err = (sign * fs.WRONG_START[0], sign * fs.WRONG_START[1])
     for mode in fs.TABLE_MODES:
-        m = fs.run_case(fs.trajectories()["line"], mode, 0, 0.0, start_error=err).metrics()
-        assert m["convergence_time_s"] is not None and m["convergence_time_s"] <= 0.5, (mode, m)
+        for seed in (0, 1, 2):
+            m = fs.run_case(fs.trajectories()["line"], mode, seed, 0.0,
+                            start_error=err).metrics()
+            conv = m["convergence_time_s"]
+            assert conv is not None and 0.0 < conv <= 0.5, (mode, seed, conv)
 
 
 @pytest.mark.parametrize("tname", list(fs.RESET_AT))
 def test_an_estimator_reset_in_motion_converges_within_half_a_second(tname):
     for mode in fs.TABLE_MODES:
-        r = fs.reset_mid_motion(fs.trajectories()[tname], mode, 0, fs.RESET_AT[tname])
-        assert r["convergence_s"] is not None and r["convergence_s"] <= 0.5, (mode, r)
-        assert r["latched"]  # the controller is off while it re-converges
+        for seed in (0, 1, 2):
+            r = fs.reset_mid_motion(fs.trajectories()[tname], mode, seed, fs.RESET_AT[tname])
+            assert r["convergence_s"] is not None and r["convergence_s"] <= 0.5, (mode, seed, r)
+            assert r["latched"]  # the controller is off while it re-converges
 
 
 # ----------------------------------------------------------------------------- the CLI

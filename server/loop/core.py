@@ -479,7 +479,10 @@ class LoopCore:
             est.reinitialise()
             how = "reinitialised"
         else:
+            from estimator_core.estimation.fault_detection import latch
+
             est.reset(self._last_s_meas.copy(), sample=self.k)
+            latch(est.kernel_state.monitor)  # off while it converges, as after reinitialise
             how = "at_rest"
         self._event("estimator_reset", how=how)
         return EstimatorReset(reset_k=self.k, how=how)
@@ -505,9 +508,10 @@ class LoopCore:
         t0 = now + self.T if cmd.t0 is None else cmd.t0
         if not isinstance(t0, (int, float)) or isinstance(t0, bool):
             raise TypeError(f"t0 must be a number of seconds on the loop's clock, got {t0!r}")
-        if t0 < now:
-            raise ValueError(f"t0 = {t0:g} s is in the past: the loop is at t = {now:.4f} s "
-                             f"(give t0 >= {now:.4f} s, or leave it out for the next sample)")
+        if not t0 > now:  # the reading at t = now is taken already
+            raise ValueError(f"t0 = {t0:g} s is not in the future: the loop is at t = "
+                             f"{now:.4f} s (give t0 > {now:.4f} s, or leave it out for the next "
+                             f"sample)")
         duration = math.inf if cmd.duration is None else cmd.duration
         spec = FaultSpec(cmd.kind, cmd.target, float(t0), duration, cmd.param)  # validates
         (k0, k1), = self.loop.emulator.add_faults((spec,))

@@ -613,10 +613,12 @@ def render_fault_text(f: dict) -> str:
             "nominal and mismatched truth (EI × 1.03, end-effector mass × 1.10), default line, "
             "circle and p2p, controller off and `paper+damping`, 20 s settle hold (120 runs), "
             "and the exact truth with the second-order n_e = 3 estimator (seed 0). Wrong start "
-            "(`--estimator-start-error ±5,±1`, seeds 0–9, both modes): the estimate within "
-            f"0.5 mm for good after at most {sig(worst)} s. The estimator reset in motion "
+            "(`--estimator-start-error ±5,±1`, seeds 0–9, both modes, at rest before the "
+            "default line's motion): the estimate within 0.5 mm from then to the motion's start "
+            f"after at most {sig(worst)} s. The estimator reset in motion "
             "(`POST /api/estimator/reset`: the default line at 1.25 s and the circle at 2.0 s, "
-            f"seeds 0–9, both modes): within 0.5 mm for good after at most {sig(reset)} s.")
+            f"seeds 0–9, both modes): within 0.5 mm to the run's end after at most {sig(reset)} "
+            "s.")
 
 
 @dataclass(frozen=True)
