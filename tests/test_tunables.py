@@ -192,9 +192,10 @@ def test_flags_are_distinct_bits_defined_once():
     from server.loop import core
 
     flags = {n: getattr(tunables, n) for n in dir(tunables) if n.startswith("FLAG_")}
-    assert sorted(flags.values()) == [1, 2, 4, 8]
+    assert sorted(flags.values()) == [1, 2, 4, 8, 16]
     assert core.FLAG_FAULT is tunables.FLAG_FAULT
     assert closedloop.FLAG_FAULT == tunables.FLAG_FAULT  # closedloop should import it too
+    assert closedloop.FLAG_ESTIMATOR_FAULT == tunables.FLAG_ESTIMATOR_FAULT
 
 
 def test_config_reply_limits_are_the_tables():
