@@ -614,6 +614,75 @@ def test_bad_estimator_tuning_is_422_and_changes_nothing(api, body, words):
     assert snapshot(api) == before
 
 
+# ----------------------------------------------------------------------------- faults (issue 13)
+
+
+def _faults(api) -> dict:
+    r = api.get("/api/faults")
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def test_a_fault_injected_through_the_api_is_detected_and_cleared(api):
+    """POST /api/faults (the fields of simulate --fault) -> its sample; the stuck gauge is
+    detected and the state and GET /api/faults say so; DELETE removes it."""
+    assert api.delete("/api/faults").status_code == 200
+    before = state(api)["estimator"]["health"]["detections"]["gauge_stuck"]
+    t0 = state(api)["t"] + 0.05
+    r = api.post("/api/faults", json={"kind": "gauge-stuck", "target": "gauge2", "t0": t0,
+                                      "duration": 0.2})
+    assert r.status_code == 200, r.text
+    body = r.json()
+    (fault,) = body["faults"]
+    assert body["source"] == "emulated" and body["k"] <= fault["sample"]
+    assert fault["sample"] == math.ceil(t0 * SAMPLE_RATE_HZ - 1e-9)
+    assert fault["end_sample"] == fault["sample"] + 800
+    wait_for(lambda: state(api)["estimator"]["health"]["detections"]["gauge_stuck"] > before,
+             "the stuck gauge to be detected")
+    listed = _faults(api)
+    assert listed["faults"] == [fault] and "gauge_stuck" in listed["health"]["detections"]
+    assert state(api)["faults"] == [fault]
+    r = api.delete("/api/faults")
+    assert r.status_code == 200 and r.json()["removed"] == 1, r.text
+    assert _faults(api)["faults"] == []
+
+
+@pytest.mark.parametrize("body, words", [
+    ({"kind": "gauge-drift", "target": "gauge2"}, ["kind"]),
+    ({"kind": "gauge-offset", "target": "drive1", "param": 3}, ["gauge1, gauge2, gauge3"]),
+    ({"kind": "gauge-nan", "target": "gauge2", "duration": 1, "param": 3}, ["takes no PARAM"]),
+    ({"kind": "gauge-nan", "target": "gauge2", "t0": 0.0, "duration": 1}, ["not in the future"]),
+    ({"kind": "gauge-nan", "target": "gauge2", "duration": -1}, ["duration"]),
+    ({"kind": "gauge-nan", "target": "gauge2", "when": 1}, ["when"]),
+])
+def test_a_bad_fault_is_422_and_changes_nothing(api, body, words):
+    api.delete("/api/faults")
+    before = snapshot(api)
+    assert_error(api.post("/api/faults", json=body), 422, *words)
+    assert snapshot(api) == before
+    assert _faults(api)["faults"] == []
+
+
+def test_the_estimator_reset_reinitialises_and_latches_the_controller_off(api):
+    """POST /api/estimator/reset re-initialises from the actuator filters (valid in motion);
+    the controller is switched off while the estimate re-converges and may be switched on
+    again (which acknowledges the latch)."""
+    wait_idle(api)
+    r = api.post("/api/controller", json={"enabled": True, "mode": "paper+damping"})
+    assert r.status_code == 200, r.text
+    try:
+        r = api.post("/api/estimator/reset")
+        assert r.status_code == 200 and r.json()["how"] == "reinitialised", r.text
+        s = wait_for(lambda: (lambda s: s if not s["controller"]["enabled"] else None)(
+            state(api)), "the controller to be switched off")
+        assert s["estimator"]["health"]["latched"]
+        r = api.post("/api/controller", json={"enabled": True})
+        assert r.status_code == 200, r.text
+        assert not state(api)["estimator"]["health"]["latched"]
+    finally:
+        api.post("/api/controller", json={"enabled": False, "mode": "paper+damping"})
+
+
 # ----------------------------------------------------------------------------- token
 
 
@@ -812,73 +881,3 @@ def test_zz_health_503_and_clear_errors_once_the_loop_is_stopped(api):
     assert_error(api.post("/api/trajectories", json=line()), 503, "not running")
     body = json.loads(api.get("/api/health").text)
     assert body["heartbeat_age_s"] is None or math.isfinite(body["heartbeat_age_s"])
-
-
-
-# ----------------------------------------------------------------------------- faults (issue 13)
-
-
-def _faults(api) -> dict:
-    r = api.get("/api/faults")
-    assert r.status_code == 200, r.text
-    return r.json()
-
-
-def test_a_fault_injected_through_the_api_is_detected_and_cleared(api):
-    """POST /api/faults (the fields of simulate --fault) -> its sample; the stuck gauge is
-    detected and the state and GET /api/faults say so; DELETE removes it."""
-    assert api.delete("/api/faults").status_code == 200
-    before = state(api)["estimator"]["health"]["detections"]["gauge_stuck"]
-    t0 = state(api)["t"] + 0.05
-    r = api.post("/api/faults", json={"kind": "gauge-stuck", "target": "gauge2", "t0": t0,
-                                      "duration": 0.2})
-    assert r.status_code == 200, r.text
-    body = r.json()
-    (fault,) = body["faults"]
-    assert body["source"] == "emulated" and body["k"] <= fault["sample"]
-    assert fault["sample"] == math.ceil(t0 * SAMPLE_RATE_HZ - 1e-9)
-    assert fault["end_sample"] == fault["sample"] + 800
-    wait_for(lambda: state(api)["estimator"]["health"]["detections"]["gauge_stuck"] > before,
-             "the stuck gauge to be detected")
-    listed = _faults(api)
-    assert listed["faults"] == [fault] and "gauge_stuck" in listed["health"]["detections"]
-    assert state(api)["faults"] == [fault]
-    r = api.delete("/api/faults")
-    assert r.status_code == 200 and r.json()["removed"] == 1, r.text
-    assert _faults(api)["faults"] == []
-
-
-@pytest.mark.parametrize("body, words", [
-    ({"kind": "gauge-drift", "target": "gauge2"}, ["kind"]),
-    ({"kind": "gauge-offset", "target": "drive1", "param": 3}, ["gauge1, gauge2, gauge3"]),
-    ({"kind": "gauge-nan", "target": "gauge2", "duration": 1, "param": 3}, ["takes no PARAM"]),
-    ({"kind": "gauge-nan", "target": "gauge2", "t0": 0.0, "duration": 1}, ["not in the future"]),
-    ({"kind": "gauge-nan", "target": "gauge2", "duration": -1}, ["duration"]),
-    ({"kind": "gauge-nan", "target": "gauge2", "when": 1}, ["when"]),
-])
-def test_a_bad_fault_is_422_and_changes_nothing(api, body, words):
-    api.delete("/api/faults")
-    before = snapshot(api)
-    assert_error(api.post("/api/faults", json=body), 422, *words)
-    assert snapshot(api) == before
-    assert _faults(api)["faults"] == []
-
-
-def test_the_estimator_reset_reinitialises_and_latches_the_controller_off(api):
-    """POST /api/estimator/reset re-initialises from the actuator filters (valid in motion);
-    the controller is switched off while the estimate re-converges and may be switched on
-    again (which acknowledges the latch)."""
-    wait_idle(api)
-    r = api.post("/api/controller", json={"enabled": True, "mode": "paper+damping"})
-    assert r.status_code == 200, r.text
-    try:
-        r = api.post("/api/estimator/reset")
-        assert r.status_code == 200 and r.json()["how"] == "reinitialised", r.text
-        s = wait_for(lambda: (lambda s: s if not s["controller"]["enabled"] else None)(
-            state(api)), "the controller to be switched off")
-        assert s["estimator"]["health"]["latched"]
-        r = api.post("/api/controller", json={"enabled": True})
-        assert r.status_code == 200, r.text
-        assert not state(api)["estimator"]["health"]["latched"]
-    finally:
-        api.post("/api/controller", json={"enabled": False, "mode": "paper+damping"})
