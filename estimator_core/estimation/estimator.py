@@ -244,9 +244,12 @@ def estimator_step(state, params, s_meas, kappa_meas, cmd, ee_p, ee_v, ee_cov, k
     reason = health_after_step_into(mon, state.events, counts, COUNT_DETECTORS, ft, kappa_meas,
                                     t.gauge_index, w.ym, w.Pyy, w.acc, dae.P,
                                     dae.P.shape[0] - dae.b.shape[0], tip, finite, s_k, cmd)
-    if reason >= 0 and dae_initialise(x, dae.P, dae.b, J, sdd_prev, s_k, sd_k, xa[:, 2], c,
-                                      t.P0_reinit, w, finite, reason == 0):
-        after_reinitialise(mon, state.events, counts, COUNT_DETECTORS, reason)
+    if reason >= 0:
+        if dae_initialise(x, dae.P, dae.b, J, sdd_prev, s_k, sd_k, xa[:, 2], c, t.P0_reinit, w,
+                          finite, reason == 0):
+            after_reinitialise(mon, state.events, counts, COUNT_DETECTORS, reason)
+        else:  # the drive estimates admit no assembly: nothing to start from; say so
+            latch(mon)
     ee_estimate_into(x, dae.P, s_k, sd_k, Pa[:, :2, :2], c, J, w, ee_p, ee_v, ee_cov)
     ee_cov[0, 0] += params.tuning.ee_model_var  # the output's kinematic model error
     ee_cov[1, 1] += params.tuning.ee_model_var
@@ -372,7 +375,8 @@ class Estimator:
         self.rig = rig
         self.params = params or EstimatorParameters()
         p = self.params.dae
-        if abs(p.T - rig.T) > 1e-15 or abs(self.params.actuator.T - rig.T) > 1e-15:
+        if (abs(p.T - rig.T) > 1e-15 or abs(self.params.actuator.T - rig.T) > 1e-15
+                or abs(self.params.faults.T - rig.T) > 1e-15):
             raise ParameterError(f"estimator sample time must equal the rig's T = {rig.T} s")
         self.basis = basis or modal_basis(rig, p.family, p.n_modes)
         # the estimator's kinematics: the paper's geometrically linear FFRF or second order

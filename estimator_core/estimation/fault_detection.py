@@ -44,10 +44,11 @@ Two stages around the filters of :mod:`estimator_core.estimation.estimator`:
      ``nis_bound`` for ``divergence_time`` s, or a non-finite or implausible state (tip
      deflection beyond ``deflection_limit``), re-initialises the DAE filter from the actuator
      filters' current estimates (:func:`~estimator_core.estimation.dae_ukf.dae_initialise`;
-     valid in motion: the rigid coordinates from the drive estimates, the elastic estimate kept
-     where finite, the covariance widened to ``P0_reinit_tip``) and latches the estimator
-     fault (the closed loop switches the controller off, bumplessly, until it is enabled
-     again).
+     valid in motion: the rigid coordinates from the drive estimates; the elastic estimate
+     kept after an innovation-triggered divergence, zeroed after a non-finite or implausible
+     state; the covariance widened to ``P0_reinit_tip``) and latches the estimator fault (the
+     closed loop switches the controller off, bumplessly, until it is enabled again). Where
+     the drive estimates admit no assembly nothing is re-initialised, but the fault latches.
    - **drive following**: the command more than ``following_limit`` from the drive estimate
      for ``following_time`` s (a drive that stops following; not while its encoder is
      flagged frozen) latches the fault too.

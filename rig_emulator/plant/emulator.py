@@ -431,7 +431,9 @@ class RigEmulator:
     # -- kernel interface ----------------------------------------------------------------
     @property
     def kernel_state(self) -> EmulatorState:
-        """The state the kernels advance in place (the same arrays for the block's life)."""
+        """The state the kernels advance in place (the same arrays for the block's life, but
+        for the faults' part, which :meth:`add_faults` and :meth:`clear_faults` replace: read
+        it again before every kernel call)."""
         return self._state
 
     @property

@@ -57,6 +57,7 @@ MAX_CLAMP_POSITION = 0.30  # m, the rig's stroke
 PARAM_UNITS = {"gauge-offset": "sigma_kappa", "gauge-burst": "sigma_kappa",
                "encoder-glitch": "m", "drive-clamp": "m"}
 FAULT_SYNTAX = "KIND:TARGET:T0:DURATION[:PARAM]"
+MAX_TIME_S = 1e6  # s (11.6 days at 4 kHz: 4e9 samples), the largest t0 and finite duration
 _NEVER = float(2 ** 62)  # the end sample of a fault lasting to the end of the run
 
 # columns of the kernel's schedule rows
@@ -82,13 +83,15 @@ class FaultSpec:
         if self.target not in targets:
             raise ParameterError(f"the target of a {self.kind} fault must be one of "
                                  f"{', '.join(targets)}; got {self.target!r}")
-        if not (_is_number(self.t0) and math.isfinite(self.t0) and self.t0 >= 0):
-            raise ParameterError(f"fault t0 must be a finite number of seconds >= 0; "
+        if not (_is_number(self.t0) and math.isfinite(self.t0) and 0 <= self.t0 <= MAX_TIME_S):
+            raise ParameterError(f"fault t0 must be a number of seconds in [0, {MAX_TIME_S:g}]; "
                                  f"got {self.t0!r}")
         if not (_is_number(self.duration) and not math.isnan(self.duration)
+                and (0 <= self.duration <= MAX_TIME_S or math.isinf(self.duration))
                 and self.duration >= 0):
-            raise ParameterError(f"fault duration must be a number of seconds >= 0 (inf: to "
-                                 f"the end of the run); got {self.duration!r}")
+            raise ParameterError(f"fault duration must be a number of seconds in [0, "
+                                 f"{MAX_TIME_S:g}] or inf (to the end of the run); got "
+                                 f"{self.duration!r}")
         if self.duration == 0 and self.kind != "encoder-glitch":
             raise ParameterError(f"a {self.kind} fault needs a duration > 0 s (only "
                                  "encoder-glitch takes 0: one sample)")

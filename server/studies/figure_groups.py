@@ -823,7 +823,14 @@ def filterpy_difference(family: str, n_modes: int, k0: int = 0,
     n = run.s_meas.shape[0] - 1 - k0 if samples is None else samples
     S = run.s_meas[k0 + 1:k0 + n + 1]
     K = run.kappa_meas[k0 + 1:k0 + n + 1]
-    params = estimator_params(n_modes=n_modes, family=family)
+    from dataclasses import replace
+
+    from estimator_core.estimation.fault_detection import FaultDetectionParameters
+
+    # the filters alone: the filterpy build has no fault detectors, and a restart in the
+    # motion (k0 > 0) is a wrong start they would answer
+    params = replace(estimator_params(n_modes=n_modes, family=family),
+                     faults=FaultDetectionParameters(enabled=False))
     est = Estimator(run.config.rig, params)
     est.reset(run.s_meas[k0])
     ee = est.run(S, K).ee
