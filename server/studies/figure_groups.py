@@ -661,14 +661,17 @@ def gain_key(P: float, D: float) -> str:
     return f"P{P:g}_D{D:g}"
 
 
-def stability_result(mode: str, **kwargs) -> dict:
+def stability_result(mode: str, emulator=None, **kwargs) -> dict:
     """``rig_emulator.loop.closedloop.stability_map`` of the default line for ``mode``'s documented
-    defaults, as ``flexrig stability-map`` runs it (``kwargs`` go to stability_map)."""
+    defaults, as ``flexrig stability-map`` runs it, on ``emulator`` (an ``EmulatorConfig``; None:
+    the default, linear truth); ``kwargs`` go to stability_map."""
     from estimator_core.control.controller import ControllerParameters
     from estimator_core.motion.trajectories import default_line
     from rig_emulator.loop.closedloop import ClosedLoopConfig, stability_map
 
     cfg = ClosedLoopConfig(controller=ControllerParameters.for_mode(mode), mode=mode)
+    if emulator is not None:
+        cfg = ClosedLoopConfig(emulator=emulator, controller=cfg.controller, mode=mode)
     kwargs.setdefault("hold", STABILITY_HOLD_S)
     return stability_map(default_line(), cfg, seed=0, **kwargs)
 
@@ -723,30 +726,45 @@ def rest_key(P: float, D: float, K: float) -> str:
     return f"P{P:g}_D{D:g}_K{K:g}"
 
 
+def record_at_rest(out: Recorder, mode: str, seeds, emulator=None, prefix: str = "",
+                   where: str = "") -> float:
+    """The at-rest check of ``mode`` at every point of its gain box
+    (``rig_emulator.loop.closedloop.gain_box_points``), ``seeds`` each, on ``emulator`` (None:
+    the linear truth): figures ``{prefix}{mode}.{point}.seed{n}.*`` and the worst error, whose
+    label ends in ``where``. Returns the worst maximum error [mm]."""
+    from rig_emulator.loop.closedloop import ClosedLoopConfig, gain_box_points, rest_check
+
+    worst = 0.0
+    for params in gain_box_points(mode):
+        cfg = ClosedLoopConfig(controller=params, mode=mode)
+        if emulator is not None:
+            cfg = ClosedLoopConfig(emulator=emulator, controller=params, mode=mode)
+        key = rest_key(params.P, params.D, params.K)
+        command = (f"rig_emulator.loop.closedloop.rest_check(mode={mode!r}, P={params.P:g}, "
+                   f"D={params.D:g}, K={params.K:g}, duration_s={AT_REST_S:g})")
+        if emulator is not None:
+            command += f" on EmulatorConfig(truth={emulator.truth!r})"
+        for seed in seeds:
+            r = rest_check(cfg, seed, AT_REST_S)
+            pre = f"{prefix}{mode}.{key}.seed{seed}"
+            out.add(f"{pre}.max_error_mm", r.max_error_mm, "mm", rel(0.15, 0.02), command, seed)
+            out.add(f"{pre}.stable", bool(r.stable), "", EXACT, command, seed)
+            worst = max(worst, r.max_error_mm)
+    out.add(f"{prefix}{mode}.worst_max_error_mm", worst, "mm", rel(0.15, 0.02),
+            f"{mode}: every box point{where}", None)
+    return worst
+
+
 def _group_at_rest(out: Recorder) -> None:
     """Issue 10, section 1: each mode on, at rest at home, at the validated box's corners, edge
     midpoints and centre (``rig_emulator.loop.closedloop.gain_box_points``: (P, D) for `paper` and
     `paper+damping`, plus K at its bounds for `paper+damping`; K for `damping`), seeds 0-4,
     60 s each; the tip must stay within 0.5 mm (``RestCheck.stable``)."""
-    from rig_emulator.loop.closedloop import ClosedLoopConfig, gain_box_points, rest_check
+    from rig_emulator.loop.closedloop import gain_box_points
 
     for mode in AT_REST_MODES:
         t0 = time.perf_counter()
-        worst = 0.0
-        for params in gain_box_points(mode):
-            cfg = ClosedLoopConfig(controller=params, mode=mode)
-            key = rest_key(params.P, params.D, params.K)
-            command = (f"rig_emulator.loop.closedloop.rest_check(mode={mode!r}, P={params.P:g}, "
-                       f"D={params.D:g}, K={params.K:g}, duration_s={AT_REST_S:g})")
-            for seed in AT_REST_SEEDS:
-                r = rest_check(cfg, seed, AT_REST_S)
-                pre = f"{mode}.{key}.seed{seed}"
-                out.add(f"{pre}.max_error_mm", r.max_error_mm, "mm", rel(0.15, 0.02), command,
-                        seed)
-                out.add(f"{pre}.stable", bool(r.stable), "", EXACT, command, seed)
-                worst = max(worst, r.max_error_mm)
-        out.add(f"{mode}.worst_max_error_mm", worst, "mm", rel(0.15, 0.02),
-                f"{mode}: every box point and seed", None)
+        worst = record_at_rest(out, mode, AT_REST_SEEDS, where=" and seed")
         out.note(f"{mode}: {len(gain_box_points(mode))} box points x {len(AT_REST_SEEDS)} "
                  f"seeds, worst {worst:.3f} mm, {time.perf_counter() - t0:.0f} s")
 
@@ -762,23 +780,13 @@ def _group_exact_stability(out: Recorder) -> None:
     as ``flexrig stability-map --truth exact`` runs them. One seed where the linear truth's
     groups take five: on the exact truth a sample costs ~4x, and the seeds vary only the sensor
     noise."""
-    from estimator_core.control.controller import ControllerParameters
-    from estimator_core.motion.trajectories import default_line
-    from rig_emulator.loop.closedloop import (
-        ClosedLoopConfig,
-        gain_box_points,
-        rest_check,
-        stability_map,
-    )
+    from rig_emulator.loop.closedloop import gain_box_points
     from rig_emulator.plant.emulator import EmulatorConfig
 
     emulator = EmulatorConfig(truth="exact")
     for mode in STABILITY_MODES:
         t0 = time.perf_counter()
-        cfg = ClosedLoopConfig(emulator=emulator,
-                               controller=ControllerParameters.for_mode(mode), mode=mode)
-        r = stability_map(default_line(), cfg, seed=0, hold=STABILITY_HOLD_S,
-                          rest_seeds=EXACT_REST_SEEDS)
+        r = stability_result(mode, emulator=emulator, rest_seeds=EXACT_REST_SEEDS)
         for row in r["grid"]:
             record_stability_row(out, mode, row, gain_key(row["P"], row["D"]), truth="exact")
         record_stability_row(out, mode, r["without_compensation"], "without_compensation",
@@ -791,22 +799,8 @@ def _group_exact_stability(out: Recorder) -> None:
                  f"{time.perf_counter() - t0:.0f} s")
     for mode in AT_REST_MODES:
         t0 = time.perf_counter()
-        worst = 0.0
-        for params in gain_box_points(mode):
-            cfg = ClosedLoopConfig(emulator=emulator, controller=params, mode=mode)
-            key = rest_key(params.P, params.D, params.K)
-            command = (f"rig_emulator.loop.closedloop.rest_check(mode={mode!r}, P={params.P:g}, "
-                       f"D={params.D:g}, K={params.K:g}, duration_s={AT_REST_S:g}) on "
-                       f"EmulatorConfig(truth='exact')")
-            for seed in EXACT_REST_SEEDS:
-                rc = rest_check(cfg, seed, AT_REST_S)
-                pre = f"at_rest.{mode}.{key}.seed{seed}"
-                out.add(f"{pre}.max_error_mm", rc.max_error_mm, "mm", rel(0.15, 0.02), command,
-                        seed)
-                out.add(f"{pre}.stable", bool(rc.stable), "", EXACT, command, seed)
-                worst = max(worst, rc.max_error_mm)
-        out.add(f"at_rest.{mode}.worst_max_error_mm", worst, "mm", rel(0.15, 0.02),
-                f"{mode}: every box point, seed 0, exact truth", None)
+        worst = record_at_rest(out, mode, EXACT_REST_SEEDS, emulator, prefix="at_rest.",
+                               where=", seed 0, exact truth")
         out.note(f"at rest, {mode}: {len(gain_box_points(mode))} box points on the exact truth, "
                  f"worst {worst:.3f} mm, {time.perf_counter() - t0:.0f} s")
 
@@ -829,7 +823,14 @@ def filterpy_difference(family: str, n_modes: int, k0: int = 0,
     n = run.s_meas.shape[0] - 1 - k0 if samples is None else samples
     S = run.s_meas[k0 + 1:k0 + n + 1]
     K = run.kappa_meas[k0 + 1:k0 + n + 1]
-    params = estimator_params(n_modes=n_modes, family=family)
+    from dataclasses import replace
+
+    from estimator_core.estimation.fault_detection import FaultDetectionParameters
+
+    # the filters alone: the filterpy build has no fault detectors, and a restart in the
+    # motion (k0 > 0) is a wrong start they would answer
+    params = replace(estimator_params(n_modes=n_modes, family=family),
+                     faults=FaultDetectionParameters(enabled=False))
     est = Estimator(run.config.rig, params)
     est.reset(run.s_meas[k0])
     ee = est.run(S, K).ee
@@ -1048,6 +1049,107 @@ def _group_nonlinearity(out: Recorder) -> None:
     out.note("closed loop on the exact truth done")
 
 
+# ----------------------------------------------------------------------------- faults
+
+FAULT_SEEDS = SEEDS  # seeds 0-9 of the false alarms and the wrong start
+DELAY = rel(0.15, 0.002)  # detection delays [s]: a few samples of slack
+RECOVERY = {"kind": "band", "rel": 0.15, "abs": 0.05}  # recovery times [s]
+
+
+def _group_faults(out: Recorder) -> None:
+    """Issue 13: the fault table (every kind on the default line, seed 0, controller off and
+    paper+damping), the false alarms (seeds 0-9, nominal and mismatched truth, line, circle
+    and p2p, both modes, 20 s hold; the exact truth with the second-order n_e = 3 estimator
+    on seed 0), the wrong start (--estimator-start-error +-5,+-1 at rest, seeds 0-9) and the
+    estimator reset in motion (line and circle, seeds 0-9)."""
+    from estimator_core.estimation.dae_ukf import DaeUkfParameters
+    from estimator_core.estimation.estimator import EstimatorParameters
+    from server.studies import faults as fs
+
+    t0 = time.perf_counter()
+    for name, text in fs.FAULT_TABLE.items():
+        for mode in fs.TABLE_MODES:
+            r = fs.table_row(name, mode)
+            cmd = (f"flexrig simulate --json --settle-hold {fs.TABLE_HOLD_S:g} --controller "
+                   f"{mode} --fault {text}")
+            pre = f"table.{name}.{mode}"
+            out.add(f"{pre}.detected", bool(r["detected"]), "", EXACT, cmd, 0)
+            out.add(f"{pre}.detection_delay_s", r["detection_delay_s"], "s", DELAY, cmd, 0)
+            out.add(f"{pre}.peak_ee_est_error_mm", r["peak_ee_est_error_mm"], "mm",
+                    rel(0.15, 0.02), cmd, 0)
+            out.add(f"{pre}.recovery_s", r["recovery_s"], "s", RECOVERY, cmd, 0)
+            out.add(f"{pre}.divergences", r["divergences"], "", EXACT, cmd, 0)
+            out.add(f"{pre}.latched", bool(r["latched"]), "", EXACT, cmd, 0)
+            if "bias_recovery_s" in r:
+                out.add(f"{pre}.bias_recovery_s", r["bias_recovery_s"], "s", RECOVERY,
+                        f"{cmd} (the estimated curvature minus the fault-free run's, 0.1 s "
+                        "average, under 0.2 sigma_kappa)", 0)
+    out.note(f"fault table: {len(fs.FAULT_TABLE)} kinds x 2 modes, "
+             f"{time.perf_counter() - t0:.0f} s")
+    t0 = time.perf_counter()
+    total = 0
+    for tname, traj in fs.trajectories().items():
+        for truth_name, mismatch in (("nominal", None), ("mismatch", fs.FALSE_ALARM_MISMATCH)):
+            for mode in fs.TABLE_MODES:
+                n = 0
+                for seed in FAULT_SEEDS:
+                    n += fs.false_alarms(fs.run_case(traj, mode, seed, fs.FALSE_ALARM_HOLD_S,
+                                                     mismatch=mismatch))
+                total += n
+                extra = (" --truth-ei-scale 1.03 --truth-ee-mass-scale 1.10"
+                         if mismatch else "")
+                out.add(f"false_alarms.{tname}.{truth_name}.{mode}", n, "", EXACT,
+                        f"flexrig simulate --json --trajectory {tname} --controller {mode} "
+                        f"--settle-hold {fs.FALSE_ALARM_HOLD_S:g}{extra}: fault_detections "
+                        f"summed over seeds 0-9", None)
+    second = EstimatorParameters(dae=DaeUkfParameters(n_modes=3, kinematics="second-order"))
+    for tname, traj in fs.trajectories().items():
+        for mode in fs.TABLE_MODES:
+            n = fs.false_alarms(fs.run_case(traj, mode, 0, fs.TABLE_HOLD_S, truth="exact",
+                                            estimator=second))
+            total += n
+            out.add(f"false_alarms.{tname}.exact.{mode}", n, "", EXACT,
+                    f"flexrig simulate --json --trajectory {tname} --controller {mode} "
+                    f"--truth exact --estimator-kinematics second-order --estimator-modes 3 "
+                    f"--settle-hold {fs.TABLE_HOLD_S:g}: fault_detections", 0)
+    out.add("false_alarms.total", total, "", EXACT, "every false-alarm run above", None)
+    out.note(f"false alarms: {total} in {time.perf_counter() - t0:.0f} s")
+    t0 = time.perf_counter()
+    line = fs.trajectories()["line"]
+    worst = 0.0
+    for sign in (1.0, -1.0):
+        err = (sign * fs.WRONG_START[0], sign * fs.WRONG_START[1])
+        arg = f"{1e3 * err[0]:g},{1e3 * err[1]:g}"
+        for mode in fs.TABLE_MODES:
+            for seed in FAULT_SEEDS:
+                m = fs.run_case(line, mode, seed, 0.0, start_error=err).metrics()
+                conv = m["convergence_time_s"]
+                worst = max(worst, float("inf") if conv is None else conv)
+                out.add(f"wrong_start.{arg}.{mode}.seed{seed}.convergence_time_s", conv, "s",
+                        RECOVERY, f"flexrig simulate --json --controller {mode} "
+                        f"--settle-hold 0 --estimator-start-error {arg} --seed {seed}", seed)
+    out.add("wrong_start.worst_convergence_time_s", worst, "s", RECOVERY,
+            "every wrong start above", None)
+    worst_reset = 0.0
+    for tname, t_reset in fs.RESET_AT.items():
+        traj = fs.trajectories()[tname]
+        for mode in fs.TABLE_MODES:
+            for seed in FAULT_SEEDS:
+                r = fs.reset_mid_motion(traj, mode, seed, t_reset)
+                conv = r["convergence_s"]
+                worst_reset = max(worst_reset, float("inf") if conv is None else conv)
+                cmd = (f"server.studies.faults.reset_mid_motion({tname}, {mode!r}, {seed}, "
+                       f"t_reset={t_reset:g})")
+                out.add(f"reset_in_motion.{tname}.{mode}.seed{seed}.convergence_s", conv, "s",
+                        RECOVERY, cmd, seed)
+                out.add(f"reset_in_motion.{tname}.{mode}.seed{seed}.peak_mm", r["peak_mm"],
+                        "mm", rel(0.15, 0.02), cmd, seed)
+    out.add("reset_in_motion.worst_convergence_s", worst_reset, "s", RECOVERY,
+            "every reset above", None)
+    out.note(f"wrong start worst {worst:.3f} s, reset in motion worst {worst_reset:.3f} s, "
+             f"{time.perf_counter() - t0:.0f} s")
+
+
 # ----------------------------------------------------------------------------- groups
 
 
@@ -1076,6 +1178,8 @@ GROUPS: dict[str, Group] = {
     "exact-stability": Group(_group_exact_stability, True, "the stability map and the at-rest "
                                                            "check of the gain box on the exact "
                                                            "truth (seed 0)"),
+    "faults": Group(_group_faults, True, "the fault table, the false alarms, the wrong start "
+                                         "and the estimator reset in motion"),
 }
 
 
