@@ -133,14 +133,18 @@ def _point(text: str) -> tuple[float, float]:
     return (x, y)
 
 
-def _gains(text: str) -> tuple[float, float]:
-    parts = text.split(",")
+def _two_numbers(text: str, expected: str) -> tuple[float, float]:
+    """Two comma-separated numbers; else "expected {expected} (two numbers ...)"."""
     try:
-        P, D = (float(p) for p in parts)
+        a, b = (float(p) for p in text.split(","))
     except ValueError:
         raise argparse.ArgumentTypeError(
-            f"expected P,D in s^-2,s^-1 (two numbers separated by a comma), got {text!r}"
-        ) from None
+            f"expected {expected} (two numbers separated by a comma), got {text!r}") from None
+    return a, b
+
+
+def _gains(text: str) -> tuple[float, float]:
+    P, D = _two_numbers(text, "P,D in s^-2,s^-1")
     if not (math.isfinite(P) and math.isfinite(D)):
         raise argparse.ArgumentTypeError(f"P,D must be finite numbers, got {text!r}")
     return (P, D)
@@ -159,13 +163,8 @@ def _start_error(text: str) -> tuple[float, float]:
     from rig_emulator.loop.closedloop import START_ERROR_LIMITS
 
     tip, drive = (1e3 * v for v in START_ERROR_LIMITS)
+    a, b = _two_numbers(text, "TIP_MM,DRIVE_MM in mm")
     parts = text.split(",")
-    try:
-        a, b = (float(p) for p in parts)
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected TIP_MM,DRIVE_MM (two numbers in mm separated by a comma), got {text!r}"
-        ) from None
     if not (math.isfinite(a) and abs(a) <= tip):
         raise argparse.ArgumentTypeError(f"TIP_MM must be a number with |TIP_MM| <= {tip:g} mm, "
                                          f"got {parts[0]!r}")
